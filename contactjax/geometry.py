@@ -1,0 +1,73 @@
+"""Rotations and plane parametrisations in ``jax.numpy``.
+
+Conventions: quaternions are scalar-first ``(w, x, y, z)`` and map tool
+coordinates to world coordinates; rotation matrices act on column vectors.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+
+def quat_to_rotmat(q: Float[Array, "... 4"]) -> Float[Array, "... 3 3"]:
+    """Rotation matrix of a scalar-first unit quaternion (normalised here)."""
+    q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    r = jnp.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ],
+        axis=-1,
+    )
+    return r.reshape(q.shape[:-1] + (3, 3))
+
+
+def tangent_basis(n: Float[Array, "3"]) -> tuple[Float[Array, "3"], Float[Array, "3"]]:
+    """Two unit vectors ``(e1, e2)`` such that ``(e1, e2, n)`` is right-handed orthonormal.
+
+    The helper axis is the world axis least aligned with ``n``, so the basis is
+    smooth wherever that choice does not switch.
+    """
+    n = n / jnp.linalg.norm(n)
+    k = jnp.argmin(jnp.abs(n))
+    helper = jnp.eye(3, dtype=n.dtype)[k]
+    e1 = helper - jnp.dot(helper, n) * n
+    e1 = e1 / jnp.linalg.norm(e1)
+    e2 = jnp.cross(n, e1)
+    return e1, e2
+
+
+def normal_from_angles(
+    beta: Float[Array, "2"], n0: Float[Array, "3"]
+) -> Float[Array, "3"]:
+    """Unit normal from two angles ``beta`` (rad) about a reference normal ``n0``.
+
+    ``n = normalize(n0 + tan(beta1) e1 + tan(beta2) e2)`` with ``(e1, e2)`` the
+    tangent basis of ``n0``: ``beta = 0`` gives ``n0`` and ``beta_i`` is the tilt
+    (rad) of ``n`` from ``n0`` toward ``e_i``. Smooth for ``|beta_i| < pi/2``,
+    with no pole near the solution, which keeps Levenberg–Marquardt well posed.
+    """
+    e1, e2 = tangent_basis(n0)
+    v = n0 + jnp.tan(beta[0]) * e1 + jnp.tan(beta[1]) * e2
+    return v / jnp.linalg.norm(v)
+
+
+def angles_from_normal(n: Float[Array, "3"], n0: Float[Array, "3"]) -> Float[Array, "2"]:
+    """Inverse of :func:`normal_from_angles` (for ``n`` in the hemisphere of ``n0``)."""
+    e1, e2 = tangent_basis(n0)
+    s = jnp.dot(n, n0)
+    return jnp.arctan2(jnp.stack([jnp.dot(n, e1), jnp.dot(n, e2)]), s)
+
+
+def safe_sqrt(x: Float[Array, "..."], eps: float = 1e-30) -> Float[Array, "..."]:
+    """``sqrt(max(x, 0))`` with a zero (not NaN) gradient at and below 0 (double where)."""
+    pos = x > eps
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def safe_norm(v: Float[Array, "... k"], eps: float = 1e-30) -> Float[Array, "..."]:
+    """Euclidean norm over the last axis with a finite gradient at 0."""
+    return safe_sqrt(jnp.sum(v * v, axis=-1), eps)

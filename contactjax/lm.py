@@ -1,0 +1,188 @@
+"""Levenberg–Marquardt for one small nonlinear least-squares problem, in JAX.
+
+Write the single problem, batch it with ``jax.vmap``: under ``vmap`` the
+``while_loop`` runs until the slowest lane stops and finished lanes keep their
+state, so every lane has its own damping and iteration count. Jacobians come
+from ``jax.jacfwd``; the condition number is that of the column-normalised
+Jacobian from its SVD (invariant to the parameters' units).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+#: Status codes of :class:`LMResult`.
+CONVERGED, MAX_ITERATIONS, NONFINITE, STALLED = 0, 1, 2, 3
+
+
+class LMResult(eqx.Module):
+    """Solution of one least-squares problem.
+
+    **Fields:**
+    - `x`: (P,) parameters at the solution.
+    - `cost`: ``0.5 * sum(r**2)`` at ``x`` (units of the residuals squared).
+    - `residuals`: (M,) residual vector at ``x``.
+    - `jac`: (M, P) Jacobian at ``x``.
+    - `iterations`: number of LM iterations taken.
+    - `status`: ``CONVERGED`` (0), ``MAX_ITERATIONS`` (1), ``NONFINITE`` (2) or
+      ``STALLED`` (3, damping grew without a successful step).
+    - `cond`: condition number of the column-normalised Jacobian (``inf`` when
+      rank deficient).
+    """
+
+    x: Float[Array, " P"]
+    cost: Float[Array, ""]
+    residuals: Float[Array, " M"]
+    jac: Float[Array, "M P"]
+    iterations: Int[Array, ""]
+    status: Int[Array, ""]
+    cond: Float[Array, ""]
+
+
+def condition_number(jac: Float[Array, "M P"]) -> Float[Array, ""]:
+    """Condition number (largest / smallest singular value) of ``jac`` with unit-norm columns.
+
+    A zero column or a rank-deficient Jacobian gives ``inf``.
+    """
+    norms = jnp.linalg.norm(jac, axis=0)
+    ok = norms > 0
+    js = jac / jnp.where(ok, norms, 1.0)
+    s = jnp.linalg.svd(js, compute_uv=False)
+    smin = s[-1]
+    good = jnp.all(ok) & (smin > s[0] * 1e-15) & jnp.all(jnp.isfinite(s))
+    return jnp.where(good, s[0] / jnp.where(good, smin, 1.0), jnp.inf)
+
+
+def levenberg_marquardt(
+    fn: Callable[[Float[Array, " P"], Any], Float[Array, " M"]],
+    x0: Float[Array, " P"],
+    args: Any = None,
+    *,
+    max_iter: int = 50,
+    xtol: float = 1e-10,
+    ftol: float = 1e-12,
+    gtol: float = 1e-14,
+    lambda0: float = 1e-3,
+) -> LMResult:
+    """Minimise ``0.5 * |fn(x, args)|^2`` from ``x0`` by Levenberg–Marquardt.
+
+    Marquardt's diagonal scaling (running maximum of ``diag(J^T J)``, as MINPACK)
+    and Nielsen's damping update. Masked residuals should be returned as zeros
+    by ``fn``. ``max_iter`` is static: a fixed budget, so a batch of problems
+    has a bounded cost.
+
+    **Arguments:**
+    - `fn`: residual function ``(x, args) -> (M,)``.
+    - `x0`: (P,) initial parameters.
+    - `args`: any pytree passed through to ``fn``.
+    - `max_iter`, `xtol`, `ftol`, `gtol`: iteration budget and stopping tolerances
+      (relative step, relative cost decrease, infinity norm of the gradient).
+    - `lambda0`: initial damping relative to the scaled Hessian.
+
+    **Returns:** an :class:`LMResult`; never raises for a bad problem (status says).
+    """
+    x0 = jnp.asarray(x0)
+    jac_fn = jax.jacfwd(fn)
+    r0 = fn(x0, args)
+    j0 = jac_fn(x0, args)
+    cost0 = 0.5 * jnp.dot(r0, r0)
+    scale0 = jnp.diag(j0.T @ j0)
+
+    def cond_fn(state):
+        return (state["it"] < max_iter) & (~state["done"])
+
+    def body(state):
+        x, r, j, cost, lam, nu, scale = (
+            state[k] for k in ("x", "r", "j", "cost", "lam", "nu", "scale")
+        )
+        a = j.T @ j
+        g = j.T @ r
+        scale = jnp.maximum(scale, jnp.diag(a))
+        dscale = jnp.where(scale > 0, scale, 1.0)
+        dx = jnp.linalg.solve(a + lam * jnp.diag(dscale), -g)
+        x_new = x + dx
+        r_new = fn(x_new, args)
+        cost_new = 0.5 * jnp.dot(r_new, r_new)
+        pred = -(jnp.dot(g, dx) + 0.5 * dx @ a @ dx)
+        actual = cost - cost_new
+        finite = jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(dx))
+        rho = jnp.where(pred > 0, actual / jnp.where(pred > 0, pred, 1.0), -1.0)
+        accept = finite & (rho > 1e-4)
+        j_new = jac_fn(x_new, args)
+        lam_acc = lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+        small_step = jnp.linalg.norm(dx) <= xtol * (jnp.linalg.norm(x) + xtol)
+        small_dec = actual <= ftol * cost
+        g_new = j_new.T @ r_new
+        small_grad = jnp.max(jnp.abs(g_new)) <= gtol
+        converged = accept & (small_step | small_dec | small_grad)
+        stalled = (~accept) & ((lam * nu > 1e16) | small_step)
+        new = dict(
+            x=jnp.where(accept, x_new, x),
+            r=jnp.where(accept, r_new, r),
+            j=jnp.where(accept, j_new, j),
+            cost=jnp.where(accept, cost_new, cost),
+            lam=jnp.where(accept, lam_acc, lam * nu),
+            nu=jnp.where(accept, 2.0, nu * 2.0),
+            scale=scale,
+            it=state["it"] + 1,
+            done=converged | stalled,
+            status=jnp.where(converged, CONVERGED, jnp.where(stalled, STALLED, MAX_ITERATIONS)),
+        )
+        return new
+
+    g0 = j0.T @ r0
+    init = dict(
+        x=x0,
+        r=r0,
+        j=j0,
+        cost=cost0,
+        lam=jnp.asarray(lambda0, x0.dtype),
+        nu=jnp.asarray(2.0, x0.dtype),
+        scale=scale0,
+        it=jnp.asarray(0),
+        done=jnp.max(jnp.abs(g0)) <= gtol,
+        status=jnp.asarray(CONVERGED),
+    )
+    out = jax.lax.while_loop(cond_fn, body, init)
+    finite = jnp.isfinite(out["cost"]) & jnp.all(jnp.isfinite(out["x"]))
+    # a stall with a tiny gradient is a converged solution, not a failure
+    status = jnp.where(
+        ~finite,
+        NONFINITE,
+        jnp.where(
+            (out["status"] == STALLED)
+            & (jnp.max(jnp.abs(out["j"].T @ out["r"])) <= 1e-8 * (1.0 + out["cost"])),
+            CONVERGED,
+            out["status"],
+        ),
+    )
+    return LMResult(
+        x=out["x"],
+        cost=out["cost"],
+        residuals=out["r"],
+        jac=out["j"],
+        iterations=out["it"],
+        status=status,
+        cond=condition_number(out["j"]),
+    )
+
+
+def gauss_newton_covariance(
+    result: LMResult, n_active: Int[Array, ""] | int
+) -> tuple[Float[Array, "P P"], Float[Array, ""]]:
+    """Parameter covariance ``s^2 (J^T J)^{-1}`` with ``s^2 = 2 cost / (m - P)``.
+
+    **Returns:** ``(covariance (P, P), s)`` where ``s`` is the residual standard
+    deviation estimate (units of the residuals).
+    """
+    p = result.x.shape[0]
+    dof = jnp.maximum(jnp.asarray(n_active) - p, 1)
+    s2 = 2.0 * result.cost / dof
+    jtj = result.jac.T @ result.jac
+    cov = s2 * jnp.linalg.pinv(jtj)
+    return cov, jnp.sqrt(s2)
