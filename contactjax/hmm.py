@@ -1,0 +1,571 @@
+"""Log-space hidden-Markov-model inference in JAX.
+
+Used by the acceptance test of the contact-state estimator: Viterbi decoding,
+forward / backward recursions, the log-likelihood and state posteriors of a
+discrete-state HMM with arbitrary (log-space) emission scores.
+
+Conventions shared by every function here:
+
+- States are 0-based, `0 .. K-1`.
+- `log_init[k] = log P(s_0 = k)`.
+- `log_trans[i, j] = log P(s_{t+1} = j | s_t = i)`. Structural zeros are `-inf`.
+- `log_emis[t, k] = log p(y_t | s_t = k)`. Rows need not be normalised.
+- `mask[t] == False` marks the observation at `t` as *missing*: its emission
+  contributes nothing (as if `log_emis[t]` were all 0, whatever it holds, NaN
+  included), but the hidden chain still transitions through `t`.
+- `length` (a Python int or a traced integer scalar; `None` means `T`) marks
+  steps `t >= length` as *padding*: they contribute neither emission nor
+  transition, so every result equals that of the unpadded length-`length`
+  sequence (padded `log_emis` entries may hold anything, NaN included). A
+  Python int must satisfy `1 <= length <= T` (else `ValueError`); a traced
+  value is clipped to `[1, T]`.
+
+Everything is `jax.jit`-compatible and `jax.vmap`-able (see `batched_viterbi`
+and `batched_log_likelihood` for batches of trials with different lengths),
+and `log_likelihood` / `forward` / `posteriors` are differentiable with respect
+to `log_init`, `log_trans` and `log_emis` without NaNs, even with `-inf`
+entries: every log-sum-exp over an all-`-inf` set returns `-inf` with a zero
+gradient. If the observations are impossible under the model (e.g. a whole
+emission row is `-inf`), the log-likelihood is `-inf`, the forward values are
+`-inf` (never NaN) from that step on, gradients are zero and posteriors are
+zero.
+"""
+
+from __future__ import annotations
+
+import numbers
+from typing import Union
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+__all__ = [
+    "viterbi",
+    "forward",
+    "backward",
+    "log_likelihood",
+    "posteriors",
+    "path_log_prob",
+    "gaussian_log_emissions",
+    "batched_viterbi",
+    "batched_log_likelihood",
+]
+
+_LengthLike = Union[int, Int[ArrayLike, ""], None]
+
+
+# ---------------------------------------------------------------------------
+# Helpers
+# ---------------------------------------------------------------------------
+
+
+def _safe_logsumexp(a: Array, axis: int) -> Array:
+    """`logsumexp` along `axis` that returns `-inf` with a zero gradient (not
+    NaN) when every entry is `-inf`."""
+    m = jnp.max(a, axis=axis, keepdims=True)
+    ok = m > -jnp.inf
+    a_safe = jnp.where(ok, a, 0.0)
+    out = jax.nn.logsumexp(a_safe, axis=axis)
+    return jnp.where(jnp.squeeze(ok, axis=axis), out, -jnp.inf)
+
+
+def _shape_str(x) -> str:
+    return str(tuple(np.shape(x)))
+
+
+def _prepare(log_init, log_trans, log_emis, mask, length, fn: str):
+    """Validate static shapes; return float arrays, the effective emissions
+    (missing and padded steps zeroed), the per-step "valid" flags and the
+    (clipped) length."""
+    log_init = jnp.asarray(log_init)
+    log_trans = jnp.asarray(log_trans)
+    log_emis = jnp.asarray(log_emis)
+    if log_init.ndim != 1:
+        raise ValueError(f"{fn}: log_init must have shape (K,), got {_shape_str(log_init)}.")
+    K = log_init.shape[0]
+    if K < 1:
+        raise ValueError(f"{fn}: need at least one state (K >= 1), got K = 0.")
+    if log_trans.shape != (K, K):
+        raise ValueError(
+            f"{fn}: log_trans must have shape (K, K) = ({K}, {K}) to match log_init, "
+            f"got {_shape_str(log_trans)}."
+        )
+    if log_emis.ndim != 2:
+        hint = " (use the batched_* functions for a batch)" if log_emis.ndim == 3 else ""
+        raise ValueError(
+            f"{fn}: log_emis must have shape (T, K), got {_shape_str(log_emis)}{hint}."
+        )
+    T = log_emis.shape[0]
+    if log_emis.shape[1] != K:
+        raise ValueError(
+            f"{fn}: log_emis last dimension must be K = {K} (from log_init), "
+            f"got shape {_shape_str(log_emis)}."
+        )
+    if T < 1:
+        raise ValueError(f"{fn}: log_emis must have at least one time step, got T = 0.")
+
+    dtype = jnp.result_type(log_init, log_trans, log_emis, jnp.float32)
+    log_init = log_init.astype(dtype)
+    log_trans = log_trans.astype(dtype)
+    log_emis = log_emis.astype(dtype)
+
+    if mask is None:
+        mask = jnp.ones((T,), dtype=bool)
+    else:
+        mask = jnp.asarray(mask)
+        if mask.shape != (T,):
+            raise ValueError(
+                f"{fn}: mask must have shape (T,) = ({T},) to match log_emis, "
+                f"got {_shape_str(mask)}."
+            )
+        mask = mask.astype(bool)
+
+    if length is None:
+        length = T
+    if isinstance(length, (numbers.Integral, np.integer)) and not isinstance(length, bool):
+        length = int(length)
+        if not 1 <= length <= T:
+            raise ValueError(f"{fn}: length must satisfy 1 <= length <= T = {T}, got {length}.")
+        length = jnp.asarray(length, dtype=jnp.int32)
+    else:
+        length = jnp.asarray(length)
+        if length.shape != ():
+            raise ValueError(
+                f"{fn}: length must be a scalar (use the batched_* functions for per-trial "
+                f"lengths), got shape {_shape_str(length)}."
+            )
+        if not jnp.issubdtype(length.dtype, jnp.integer):
+            raise ValueError(f"{fn}: length must be an integer, got dtype {length.dtype}.")
+        length = jnp.clip(length, 1, T)
+
+    t_idx = jnp.arange(T)
+    valid = t_idx < length  # (T,) True on real (non-padded) steps
+    observed = mask & valid
+    # jnp.where (not multiplication) so that NaN / -inf in missing or padded
+    # entries neither leaks into values nor into gradients.
+    emis = jnp.where(observed[:, None], log_emis, jnp.zeros((), dtype))
+    return log_init, log_trans, emis, valid, length, T, K
+
+
+# ---------------------------------------------------------------------------
+# Core recursions
+# ---------------------------------------------------------------------------
+
+
+def _forward_core(log_init, log_trans, emis, valid):
+    alpha0 = log_init + emis[0]
+
+    def step(alpha, inp):
+        e_t, v_t = inp
+        new = _safe_logsumexp(alpha[:, None] + log_trans, axis=0) + e_t
+        alpha = jnp.where(v_t, new, alpha)
+        return alpha, alpha
+
+    alpha_last, alphas = jax.lax.scan(step, alpha0, (emis[1:], valid[1:]))
+    log_alpha = jnp.concatenate([alpha0[None], alphas], axis=0)
+    log_lik = _safe_logsumexp(alpha_last, axis=0)
+    return log_alpha, log_lik
+
+
+def _backward_core(log_trans, emis, valid):
+    K = log_trans.shape[0]
+    beta_last = jnp.zeros((K,), dtype=log_trans.dtype)
+
+    def step(beta_next, inp):
+        # Computes beta_t from beta_{t+1}; the transition t -> t+1 is real iff
+        # step t+1 is not padding.
+        e_next, v_next = inp
+        new = _safe_logsumexp(log_trans + (e_next + beta_next)[None, :], axis=1)
+        beta = jnp.where(v_next, new, beta_next)
+        return beta, beta
+
+    _, betas = jax.lax.scan(step, beta_last, (emis[1:], valid[1:]), reverse=True)
+    return jnp.concatenate([betas, beta_last[None]], axis=0)
+
+
+# ---------------------------------------------------------------------------
+# Public API
+# ---------------------------------------------------------------------------
+
+
+def viterbi(
+    log_init: Float[ArrayLike, " K"],
+    log_trans: Float[ArrayLike, "K K"],
+    log_emis: Float[ArrayLike, "T K"],
+    mask: Bool[ArrayLike, " T"] | None = None,
+    length: _LengthLike = None,
+) -> tuple[Int[Array, " T"], Float[Array, ""]]:
+    """Most probable state sequence (Viterbi / max-product algorithm).
+
+    A forward `jax.lax.scan` stores back-pointers, a reverse `jax.lax.scan`
+    backtraces them. Ties are broken towards the lower state index.
+
+    **Arguments:**
+
+    - `log_init`: `(K,)` log initial-state probabilities.
+    - `log_trans`: `(K, K)` log transition matrix,
+      `log_trans[i, j] = log P(s_{t+1} = j | s_t = i)`; `-inf` for structural zeros.
+    - `log_emis`: `(T, K)` log emission scores `log p(y_t | s_t = k)`.
+    - `mask`: optional `(T,)` boolean; `False` marks a missing observation
+      (emission ignored, chain still transitions). `None` = all observed.
+    - `length`: optional Python int or traced integer scalar; steps
+      `t >= length` are padding. `None` = `T`.
+
+    **Returns:**
+
+    A tuple `(path, log_prob)`:
+
+    - `path`: `(T,)` int32 best state sequence; `path[t] = path[length - 1]`
+      for padded steps `t >= length`.
+    - `log_prob`: scalar joint log-probability `log p(path, y)` of the best
+      path and the (non-missing, non-padded) observations. If every path has
+      probability zero, `log_prob = -inf` and `path` is unspecified (but
+      in-range).
+    """
+    log_init, log_trans, emis, valid, _, T, K = _prepare(
+        log_init, log_trans, log_emis, mask, length, "viterbi"
+    )
+    delta0 = log_init + emis[0]
+    identity = jnp.arange(K, dtype=jnp.int32)
+
+    def fwd(delta, inp):
+        e_t, v_t = inp
+        scores = delta[:, None] + log_trans  # (from, to)
+        bp = jnp.argmax(scores, axis=0).astype(jnp.int32)
+        new = jnp.max(scores, axis=0) + e_t
+        delta = jnp.where(v_t, new, delta)
+        # A padded step "stays put": identity back-pointers repeat the state.
+        bp = jnp.where(v_t, bp, identity)
+        return delta, bp
+
+    delta_last, bps = jax.lax.scan(fwd, delta0, (emis[1:], valid[1:]))
+    last_state = jnp.argmax(delta_last).astype(jnp.int32)
+    log_prob = jnp.max(delta_last)
+
+    def back(state, bp):
+        prev = bp[state]
+        return prev, prev
+
+    _, prev_states = jax.lax.scan(back, last_state, bps, reverse=True)
+    path = jnp.concatenate([prev_states, last_state[None]], axis=0)
+    return path, log_prob
+
+
+def forward(
+    log_init: Float[ArrayLike, " K"],
+    log_trans: Float[ArrayLike, "K K"],
+    log_emis: Float[ArrayLike, "T K"],
+    mask: Bool[ArrayLike, " T"] | None = None,
+    length: _LengthLike = None,
+) -> tuple[Float[Array, "T K"], Float[Array, ""]]:
+    """Forward algorithm in log space.
+
+    **Arguments:**
+
+    - `log_init`: `(K,)` log initial-state probabilities.
+    - `log_trans`: `(K, K)` log transition matrix (`[from, to]`).
+    - `log_emis`: `(T, K)` log emission scores.
+    - `mask`: optional `(T,)` boolean missing-observation mask (`False` = missing).
+    - `length`: optional Python int or traced integer scalar; steps
+      `t >= length` are padding. `None` = `T`.
+
+    **Returns:**
+
+    A tuple `(log_alpha, log_lik)`:
+
+    - `log_alpha`: `(T, K)`, `log_alpha[t, k] = log p(y_0..y_t, s_t = k)`. At
+      padded steps `t >= length` it repeats `log_alpha[length - 1]` (so
+      `logsumexp(log_alpha[t]) = log_lik` for every `t >= length - 1`).
+      Entries are `-inf` where unreachable, never NaN.
+    - `log_lik`: scalar `log p(y)` (`-inf` if the observations are impossible).
+    """
+    log_init, log_trans, emis, valid, _, _, _ = _prepare(
+        log_init, log_trans, log_emis, mask, length, "forward"
+    )
+    return _forward_core(log_init, log_trans, emis, valid)
+
+
+def backward(
+    log_init: Float[ArrayLike, " K"],
+    log_trans: Float[ArrayLike, "K K"],
+    log_emis: Float[ArrayLike, "T K"],
+    mask: Bool[ArrayLike, " T"] | None = None,
+    length: _LengthLike = None,
+) -> Float[Array, "T K"]:
+    """Backward algorithm in log space.
+
+    **Arguments:**
+
+    - `log_init`: `(K,)` log initial-state probabilities (only validated; the
+      backward recursion does not depend on it).
+    - `log_trans`: `(K, K)` log transition matrix (`[from, to]`).
+    - `log_emis`: `(T, K)` log emission scores.
+    - `mask`: optional `(T,)` boolean missing-observation mask (`False` = missing).
+    - `length`: optional Python int or traced integer scalar; steps
+      `t >= length` are padding. `None` = `T`.
+
+    **Returns:**
+
+    `log_beta`: `(T, K)`, `log_beta[t, k] = log p(y_{t+1}..y_{length-1} | s_t = k)`;
+    `log_beta[t] = 0` for `t >= length - 1` (padded steps included).
+    """
+    _, log_trans, emis, valid, _, _, _ = _prepare(
+        log_init, log_trans, log_emis, mask, length, "backward"
+    )
+    return _backward_core(log_trans, emis, valid)
+
+
+def log_likelihood(
+    log_init: Float[ArrayLike, " K"],
+    log_trans: Float[ArrayLike, "K K"],
+    log_emis: Float[ArrayLike, "T K"],
+    mask: Bool[ArrayLike, " T"] | None = None,
+    length: _LengthLike = None,
+) -> Float[Array, ""]:
+    """Log marginal likelihood `log p(y)` by the forward algorithm.
+
+    Differentiable w.r.t. `log_init`, `log_trans` and `log_emis` with finite
+    (never NaN) gradients, also with `-inf` entries; the gradient w.r.t.
+    `log_emis[t]` is the posterior `gamma[t]` on observed steps and 0 on
+    missing / padded steps. If `log_lik = -inf` all gradients are 0.
+
+    **Arguments:**
+
+    - `log_init`: `(K,)` log initial-state probabilities.
+    - `log_trans`: `(K, K)` log transition matrix (`[from, to]`).
+    - `log_emis`: `(T, K)` log emission scores.
+    - `mask`: optional `(T,)` boolean missing-observation mask (`False` = missing).
+    - `length`: optional Python int or traced integer scalar; steps
+      `t >= length` are padding. `None` = `T`.
+
+    **Returns:**
+
+    Scalar `log p(y)`; `-inf` if the observations are impossible under the model.
+    """
+    log_init, log_trans, emis, valid, _, _, _ = _prepare(
+        log_init, log_trans, log_emis, mask, length, "log_likelihood"
+    )
+    return _forward_core(log_init, log_trans, emis, valid)[1]
+
+
+def posteriors(
+    log_init: Float[ArrayLike, " K"],
+    log_trans: Float[ArrayLike, "K K"],
+    log_emis: Float[ArrayLike, "T K"],
+    mask: Bool[ArrayLike, " T"] | None = None,
+    length: _LengthLike = None,
+) -> tuple[Float[Array, "T K"], Float[Array, ""]]:
+    """Smoothed state marginals `P(s_t = k | y)` by forward–backward.
+
+    **Arguments:**
+
+    - `log_init`: `(K,)` log initial-state probabilities.
+    - `log_trans`: `(K, K)` log transition matrix (`[from, to]`).
+    - `log_emis`: `(T, K)` log emission scores.
+    - `mask`: optional `(T,)` boolean missing-observation mask (`False` = missing).
+    - `length`: optional Python int or traced integer scalar; steps
+      `t >= length` are padding. `None` = `T`.
+
+    **Returns:**
+
+    A tuple `(gamma, log_lik)`:
+
+    - `gamma`: `(T, K)` probabilities; rows sum to 1 for `t < length` and are
+      all 0 at padded steps `t >= length`. All zeros if `log_lik = -inf`.
+    - `log_lik`: scalar `log p(y)`.
+    """
+    log_init, log_trans, emis, valid, _, _, _ = _prepare(
+        log_init, log_trans, log_emis, mask, length, "posteriors"
+    )
+    log_alpha, log_lik = _forward_core(log_init, log_trans, emis, valid)
+    log_beta = _backward_core(log_trans, emis, valid)
+    ok = valid[:, None] & (log_lik > -jnp.inf)
+    # Guard before the subtraction: -inf - (-inf) would be NaN.
+    log_gamma = jnp.where(ok, log_alpha + log_beta - jnp.where(ok, log_lik, 0.0), -jnp.inf)
+    gamma = jnp.exp(log_gamma)
+    return gamma, log_lik
+
+
+def path_log_prob(
+    log_init: Float[ArrayLike, " K"],
+    log_trans: Float[ArrayLike, "K K"],
+    log_emis: Float[ArrayLike, "T K"],
+    path: Int[ArrayLike, " T"],
+    mask: Bool[ArrayLike, " T"] | None = None,
+    length: _LengthLike = None,
+) -> Float[Array, ""]:
+    """Joint log-probability `log p(path, y)` of a given state sequence.
+
+    **Arguments:**
+
+    - `log_init`: `(K,)` log initial-state probabilities.
+    - `log_trans`: `(K, K)` log transition matrix (`[from, to]`).
+    - `log_emis`: `(T, K)` log emission scores.
+    - `path`: `(T,)` integer states in `0 .. K-1`; entries at padded steps
+      `t >= length` are ignored.
+    - `mask`: optional `(T,)` boolean missing-observation mask (`False` = missing).
+    - `length`: optional Python int or traced integer scalar; steps
+      `t >= length` are padding. `None` = `T`.
+
+    **Returns:**
+
+    Scalar `log P(s_0) + sum_t log p(y_t | s_t) + sum_t log P(s_t | s_{t-1})`
+    over real steps (`-inf` if the path uses a structurally forbidden
+    transition or state).
+    """
+    log_init, log_trans, emis, valid, _, T, _ = _prepare(
+        log_init, log_trans, log_emis, mask, length, "path_log_prob"
+    )
+    path = jnp.asarray(path)
+    if path.shape != (T,):
+        raise ValueError(
+            f"path_log_prob: path must have shape (T,) = ({T},), got {_shape_str(path)}."
+        )
+    if not jnp.issubdtype(path.dtype, jnp.integer):
+        raise ValueError(f"path_log_prob: path must be integer, got dtype {path.dtype}.")
+    e_terms = jnp.take_along_axis(emis, path[:, None], axis=1)[:, 0]  # 0 where missing/padded
+    tr_terms = log_trans[path[:-1], path[1:]]
+    tr_terms = jnp.where(valid[1:], tr_terms, jnp.zeros((), tr_terms.dtype))
+    return log_init[path[0]] + jnp.sum(e_terms) + jnp.sum(tr_terms)
+
+
+def gaussian_log_emissions(
+    obs: Float[ArrayLike, "T D"],
+    obs_mask: Bool[ArrayLike, "T D"] | None,
+    means: Float[ArrayLike, "K D"],
+    log_scales: Float[ArrayLike, "K D"],
+) -> Float[Array, "T K"]:
+    """Diagonal-Gaussian log densities of each observation under each state.
+
+    `out[t, k] = sum_{d observed} log N(obs[t, d]; means[k, d], exp(log_scales[k, d])^2)`.
+    Unobserved dims (`obs_mask[t, d] == False`) contribute 0, so a fully
+    unobserved row gives an all-zero row (equivalent to a missing step). Values
+    of `obs` in unobserved entries (NaN included) never leak into the output
+    or its gradients.
+
+    **Arguments:**
+
+    - `obs`: `(T, D)` observations.
+    - `obs_mask`: `(T, D)` boolean, `True` where observed; `None` = all
+      observed (then NaNs in `obs` do propagate).
+    - `means`: `(K, D)` per-state means.
+    - `log_scales`: `(K, D)` per-state log standard deviations.
+
+    **Returns:**
+
+    `(T, K)` log emission scores, suitable as `log_emis`.
+    """
+    obs = jnp.asarray(obs)
+    means = jnp.asarray(means)
+    log_scales = jnp.asarray(log_scales)
+    if obs.ndim != 2:
+        raise ValueError(f"gaussian_log_emissions: obs must be (T, D), got {_shape_str(obs)}.")
+    T, D = obs.shape
+    if means.ndim != 2 or means.shape[1] != D:
+        raise ValueError(
+            f"gaussian_log_emissions: means must be (K, D) with D = {D}, got {_shape_str(means)}."
+        )
+    if log_scales.shape != means.shape:
+        raise ValueError(
+            "gaussian_log_emissions: log_scales must have the same shape (K, D) as means "
+            f"{_shape_str(means)}, got {_shape_str(log_scales)}."
+        )
+    dtype = jnp.result_type(obs, means, log_scales, jnp.float32)
+    obs = obs.astype(dtype)
+    means = means.astype(dtype)
+    log_scales = log_scales.astype(dtype)
+    if obs_mask is None:
+        obs_mask = jnp.ones((T, D), dtype=bool)
+    else:
+        obs_mask = jnp.asarray(obs_mask)
+        if obs_mask.shape != (T, D):
+            raise ValueError(
+                f"gaussian_log_emissions: obs_mask must have shape (T, D) = ({T}, {D}), "
+                f"got {_shape_str(obs_mask)}."
+            )
+        obs_mask = obs_mask.astype(bool)
+    obs_safe = jnp.where(obs_mask, obs, jnp.zeros((), dtype))
+    z = (obs_safe[:, None, :] - means[None, :, :]) * jnp.exp(-log_scales)[None, :, :]
+    terms = -0.5 * z**2 - log_scales[None, :, :] - 0.5 * jnp.log(2.0 * jnp.pi).astype(dtype)
+    terms = jnp.where(obs_mask[:, None, :], terms, jnp.zeros((), dtype))
+    return jnp.sum(terms, axis=-1)
+
+
+def _prepare_batch(log_emis, mask, lengths, fn: str):
+    log_emis = jnp.asarray(log_emis)
+    if log_emis.ndim != 3:
+        raise ValueError(f"{fn}: log_emis must have shape (B, T, K), got {_shape_str(log_emis)}.")
+    B, T, _ = log_emis.shape
+    if mask is not None:
+        mask = jnp.asarray(mask)
+        if mask.shape != (B, T):
+            raise ValueError(
+                f"{fn}: mask must have shape (B, T) = ({B}, {T}), got {_shape_str(mask)}."
+            )
+    if lengths is not None:
+        lengths = jnp.asarray(lengths)
+        if lengths.shape != (B,):
+            raise ValueError(
+                f"{fn}: lengths must have shape (B,) = ({B},), got {_shape_str(lengths)}."
+            )
+        if not jnp.issubdtype(lengths.dtype, jnp.integer):
+            raise ValueError(f"{fn}: lengths must be integer, got dtype {lengths.dtype}.")
+    in_axes = (None, None, 0, None if mask is None else 0, None if lengths is None else 0)
+    return log_emis, mask, lengths, in_axes
+
+
+def batched_viterbi(
+    log_init: Float[ArrayLike, " K"],
+    log_trans: Float[ArrayLike, "K K"],
+    log_emis: Float[ArrayLike, "B T K"],
+    mask: Bool[ArrayLike, "B T"] | None = None,
+    lengths: Int[ArrayLike, " B"] | None = None,
+) -> tuple[Int[Array, "B T"], Float[Array, " B"]]:
+    """`viterbi` vmapped over a batch of trials sharing `log_init`/`log_trans`.
+
+    **Arguments:**
+
+    - `log_init`: `(K,)` log initial-state probabilities.
+    - `log_trans`: `(K, K)` log transition matrix (`[from, to]`).
+    - `log_emis`: `(B, T, K)` log emission scores, padded to a common `T`.
+    - `mask`: optional `(B, T)` boolean missing-observation mask.
+    - `lengths`: optional `(B,)` integer true lengths (clipped to `[1, T]`);
+      `None` = all `T`.
+
+    **Returns:**
+
+    A tuple `(paths, log_probs)` of shapes `(B, T)` (int32) and `(B,)`, each
+    row as `viterbi` would return for that trial.
+    """
+    log_emis, mask, lengths, in_axes = _prepare_batch(log_emis, mask, lengths, "batched_viterbi")
+    return jax.vmap(viterbi, in_axes=in_axes)(log_init, log_trans, log_emis, mask, lengths)
+
+
+def batched_log_likelihood(
+    log_init: Float[ArrayLike, " K"],
+    log_trans: Float[ArrayLike, "K K"],
+    log_emis: Float[ArrayLike, "B T K"],
+    mask: Bool[ArrayLike, "B T"] | None = None,
+    lengths: Int[ArrayLike, " B"] | None = None,
+) -> Float[Array, " B"]:
+    """`log_likelihood` vmapped over a batch of trials sharing `log_init`/`log_trans`.
+
+    **Arguments:**
+
+    - `log_init`: `(K,)` log initial-state probabilities.
+    - `log_trans`: `(K, K)` log transition matrix (`[from, to]`).
+    - `log_emis`: `(B, T, K)` log emission scores, padded to a common `T`.
+    - `mask`: optional `(B, T)` boolean missing-observation mask.
+    - `lengths`: optional `(B,)` integer true lengths (clipped to `[1, T]`);
+      `None` = all `T`.
+
+    **Returns:**
+
+    `(B,)` per-trial log-likelihoods.
+    """
+    log_emis, mask, lengths, in_axes = _prepare_batch(
+        log_emis, mask, lengths, "batched_log_likelihood"
+    )
+    return jax.vmap(log_likelihood, in_axes=in_axes)(log_init, log_trans, log_emis, mask, lengths)
