@@ -54,7 +54,9 @@ def condition_number(jac: Float[Array, "M P"]) -> Float[Array, ""]:
     js = jac / jnp.where(ok, norms, 1.0)
     s = jnp.linalg.svd(js, compute_uv=False)
     smin = s[-1]
-    good = jnp.all(ok) & (smin > s[0] * 1e-15) & jnp.all(jnp.isfinite(s))
+    # fewer rows than columns: the missing singular values are zero
+    full_rank_shape = jac.shape[0] >= jac.shape[1]
+    good = full_rank_shape & jnp.all(ok) & (smin > s[0] * 1e-15) & jnp.all(jnp.isfinite(s))
     return jnp.where(good, s[0] / jnp.where(good, smin, 1.0), jnp.inf)
 
 
@@ -87,6 +89,8 @@ def levenberg_marquardt(
     **Returns:** an :class:`LMResult`; never raises for a bad problem (status says).
     """
     x0 = jnp.asarray(x0)
+    if not jnp.issubdtype(x0.dtype, jnp.floating):
+        x0 = x0.astype(float)
     jac_fn = jax.jacfwd(fn)
     r0 = fn(x0, args)
     j0 = jac_fn(x0, args)
@@ -120,7 +124,11 @@ def levenberg_marquardt(
         g_new = j_new.T @ r_new
         small_grad = jnp.max(jnp.abs(g_new)) <= gtol
         converged = accept & (small_step | small_dec | small_grad)
-        stalled = (~accept) & ((lam * nu > 1e16) | small_step)
+        # a rejected step whose predicted decrease is below the cost's rounding
+        # error means we are at the minimum to working precision (MINPACK's test)
+        lost_in_rounding = (~accept) & finite & (pred <= 64 * jnp.finfo(x.dtype).eps * cost)
+        converged = converged | lost_in_rounding
+        stalled = (~accept) & (~lost_in_rounding) & ((lam * nu > 1e16) | small_step)
         new = dict(
             x=jnp.where(accept, x_new, x),
             r=jnp.where(accept, r_new, r),

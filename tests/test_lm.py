@@ -1,0 +1,633 @@
+"""Tests for contactjax.lm (and the window fits of contactjax.estimate) against scipy.
+
+Reference: ``scipy.optimize.least_squares(method="lm")`` (MINPACK's lmder) with
+``xtol = ftol = gtol = 1e-15`` from the same start, given the Jacobian from
+``jax.jacfwd`` of the same residual so that only the optimisers differ; for
+the face windows an independent NumPy model with an analytic Jacobian and its
+own normal parametrisation is used instead. Covariances are checked against
+``s^2 (J^T J)^{-1}`` built in NumPy from scipy's Jacobian and against a
+Monte-Carlo over noise realisations; condition numbers against
+``np.linalg.cond``.
+
+Tolerances. Where the minimum is well conditioned both solvers stop within
+~1e-10 relative of it, so solutions are compared at 1e-6 relative and final
+costs at 1e-8 relative (the cost is quadratic in the parameter error). For
+zero-residual problems the costs are compared absolutely (both < 1e-20).
+Powell's singular function has a singular Jacobian at its minimum and both
+solvers converge only linearly there, so only ``|x| < 1e-3`` and a tiny cost
+are required. The 25-sample face window is ill conditioned (smallest singular
+value of J ~1e-3): see ``_compare_ill_conditioned`` for its looser parameter
+tolerance. vmap vs loop: the same arithmetic per lane, 1e-12 relative.
+
+Two regression tests pin fixed bugs: the condition number of a Jacobian with
+fewer rows than columns, and a converged fit reported STALLED.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+
+import contactjax  # noqa: F401  (float64)
+from contactjax import estimate as E
+from contactjax.geometry import normal_from_angles, tangent_basis
+from contactjax.lm import (
+    CONVERGED,
+    MAX_ITERATIONS,
+    NONFINITE,
+    STALLED,
+    condition_number,
+    gauss_newton_covariance,
+    levenberg_marquardt,
+)
+
+import helpers as H
+
+SCIPY_TOL = dict(method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+
+
+def _solver(fn, **kw):
+    return jax.jit(lambda x0, args: levenberg_marquardt(fn, x0, args, **kw))
+
+
+def _scipy(fn, x0, args, max_nfev=None):
+    f = jax.jit(fn)
+    j = jax.jit(jax.jacfwd(fn))
+    return least_squares(
+        lambda x: np.asarray(f(x, args)),
+        np.asarray(x0, float),
+        jac=lambda x: np.asarray(j(x, args)),
+        max_nfev=max_nfev,
+        **SCIPY_TOL,
+    )
+
+
+def _compare(res, ref, x_rtol=1e-6, x_atol=0.0, cost_rtol=1e-8):
+    x = np.asarray(res.x)
+    np.testing.assert_allclose(x, ref.x, rtol=x_rtol, atol=x_atol)
+    assert float(res.cost) == pytest.approx(ref.cost, rel=cost_rtol)
+    # reported residuals/cost/jac are consistent with x
+    np.testing.assert_allclose(0.5 * np.sum(np.asarray(res.residuals) ** 2), float(res.cost), rtol=1e-12)
+
+
+# ---------------------------------------------------------------------------
+# classic problems
+# ---------------------------------------------------------------------------
+
+
+def exp_residuals(x, args):
+    t, y = args
+    return x[0] * jnp.exp(-x[1] * t) + x[2] - y
+
+
+def exp_data(rng, truth=(2.5, 1.3, 0.5), noise=0.01, m=30):
+    t = np.linspace(0.0, 4.0, m)
+    y = truth[0] * np.exp(-truth[1] * t) + truth[2] + noise * rng.normal(size=m)
+    return jnp.asarray(t), jnp.asarray(y)
+
+
+def rosenbrock(x, args):
+    return jnp.stack([10.0 * (x[1] - x[0] ** 2), 1.0 - x[0]])
+
+
+def circle_residuals(x, pts):
+    return jnp.sqrt((pts[:, 0] - x[0]) ** 2 + (pts[:, 1] - x[1]) ** 2) - x[2]
+
+
+def circle_data(rng, c=(1.0, -2.0), r=3.0, arc=1.5 * np.pi, m=40, noise=0.05):
+    phi = rng.uniform(0.0, arc, size=m)
+    pts = np.column_stack([c[0] + r * np.cos(phi), c[1] + r * np.sin(phi)])
+    return jnp.asarray(pts + noise * rng.normal(size=pts.shape))
+
+
+def powell_singular(x, args):
+    return jnp.stack(
+        [
+            x[0] + 10.0 * x[1],
+            np.sqrt(5.0) * (x[2] - x[3]),
+            (x[1] - 2.0 * x[2]) ** 2,
+            np.sqrt(10.0) * (x[0] - x[3]) ** 2,
+        ]
+    )
+
+
+exp_solve = _solver(exp_residuals)
+circle_solve = _solver(circle_residuals)
+
+
+def test_exponential_fit_vs_scipy():
+    rng = np.random.default_rng(0)
+    args = exp_data(rng)
+    x0 = np.array([1.0, 0.5, 0.0])
+    res = exp_solve(x0, args)
+    ref = _scipy(exp_residuals, x0, args)
+    assert int(res.status) == CONVERGED
+    _compare(res, ref)
+    np.testing.assert_allclose(res.x, [2.5, 1.3, 0.5], atol=0.05)
+
+
+def test_rosenbrock_vs_scipy():
+    x0 = np.array([-1.2, 1.0])
+    res = _solver(rosenbrock, max_iter=200)(x0, None)
+    ref = _scipy(rosenbrock, x0, None)
+    assert int(res.status) == CONVERGED
+    np.testing.assert_allclose(res.x, [1.0, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(res.x, ref.x, rtol=1e-6)
+    assert float(res.cost) < 1e-20 and ref.cost < 1e-20
+    assert int(res.iterations) < 200
+
+
+def test_circle_fit_vs_scipy():
+    rng = np.random.default_rng(1)
+    pts = circle_data(rng)
+    x0 = np.array([0.0, 0.0, 1.0])
+    res = circle_solve(x0, pts)
+    ref = _scipy(circle_residuals, x0, pts)
+    assert int(res.status) == CONVERGED
+    _compare(res, ref)
+    np.testing.assert_allclose(res.x, [1.0, -2.0, 3.0], atol=0.05)
+
+
+def test_powell_singular_vs_scipy():
+    x0 = np.array([3.0, -1.0, 0.0, 1.0])
+    res = _solver(powell_singular, max_iter=200)(x0, None)
+    ref = _scipy(powell_singular, x0, None)
+    assert int(res.status) != NONFINITE
+    assert np.all(np.abs(np.asarray(res.x)) < 1e-3)
+    assert np.all(np.abs(ref.x) < 1e-3)
+    # the absolute gtol (1e-14) stops the library at |x| ~ 1e-5, cost ~ 1e-20
+    assert float(res.cost) < 1e-16 and ref.cost < 1e-16
+    # singular at the solution
+    assert float(res.cond) > 1e3
+
+
+def test_exact_start_returns_immediately():
+    rng = np.random.default_rng(2)
+    args = exp_data(rng, noise=0.0)
+    res = exp_solve(np.array([2.5, 1.3, 0.5]), args)
+    assert int(res.status) == CONVERGED
+    assert int(res.iterations) <= 1
+    np.testing.assert_allclose(res.x, [2.5, 1.3, 0.5], rtol=1e-12)
+
+
+def test_max_iterations_status():
+    x0 = np.array([-1.2, 1.0])
+    res = _solver(rosenbrock, max_iter=3)(x0, None)
+    assert int(res.status) == MAX_ITERATIONS
+    assert int(res.iterations) == 3
+    assert float(res.cost) < 0.5 * float(jnp.sum(rosenbrock(jnp.asarray(x0), None) ** 2))
+
+
+# ---------------------------------------------------------------------------
+# the library's window problems
+# ---------------------------------------------------------------------------
+
+N_FACE = np.array([0.1, -0.2, 0.97]) / np.linalg.norm([0.1, -0.2, 0.97])
+D_FACE, R_TRUE, L_TRUE = 0.05, 0.02, 0.1
+
+
+def _face_args(seed, noise=5e-5, m=25, tilt=(5.0, 20.0), n_off_deg=2.0):
+    rng = np.random.default_rng(seed)
+    p, rot = H.face_window(
+        rng, N_FACE, D_FACE, R_TRUE, L_TRUE, m=m, tilt_deg=tilt, noise=noise,
+        azimuth_span_deg=360.0, slide=0.01,
+    )
+    # reference normal a little off the truth
+    u, v = H.perp_basis(N_FACE)
+    off = np.deg2rad(n_off_deg)
+    n0 = np.cos(off) * N_FACE + np.sin(off) * (u + v) / np.sqrt(2)
+    return p, rot, n0
+
+
+def test_synthetic_face_window_is_on_the_plane():
+    """The builder's lowest rim point (sampled) is on the plane: sanity of the fixture."""
+    p, rot, _ = _face_args(3, noise=0.0)
+    for k in range(p.shape[0]):
+        g = H.brute_face_gap(p[k], rot[k], N_FACE, D_FACE, R_TRUE, L_TRUE)
+        assert 0.0 <= g + 1e-13 <= R_TRUE * (1 - np.cos(np.pi / H.N_RIM)) + 1e-13
+        t = np.rad2deg(H.tilt_angle_np(rot[k], N_FACE))
+        assert 5.0 - 1e-9 <= t <= 20.0 + 1e-9
+
+
+face_solve = _solver(E.face_residuals)
+
+
+@pytest.mark.parametrize("seed", [4, 5, 6])
+def test_face_residuals_vs_scipy(seed):
+    p, rot, n0 = _face_args(seed)
+    mask = np.ones(p.shape[0], bool)
+    args = (jnp.asarray(n0), jnp.asarray(p), jnp.asarray(rot), jnp.asarray(mask))
+    rng = np.random.default_rng(seed + 100)
+    x0 = np.array([0.0, 0.0, D_FACE + 1e-3, R_TRUE * 1.1, L_TRUE * 0.95]) + np.r_[
+        rng.normal(0, 0.005, 2), 0, 0, 0
+    ]
+    res = face_solve(x0, args)
+    ref = _scipy(E.face_residuals, x0, args)
+    assert int(res.status) == CONVERGED
+    _compare_ill_conditioned(res, ref, E.face_residuals, args)
+    # and near the truth (25 samples, 5e-5 m noise)
+    n_hat = np.asarray(normal_from_angles(res.x[:2], jnp.asarray(n0)))
+    assert np.rad2deg(np.arccos(min(1.0, n_hat @ N_FACE))) < 2.0
+
+
+def _compare_ill_conditioned(res, ref, fn, args):
+    """Agreement for the face problem, whose minimum is flat along one direction.
+
+    With 25 samples at 5-20 deg the smallest singular value of J is ~1e-3
+    (L, d and the normal are strongly coupled): moving 5e-8 along that
+    direction changes the cost (~2e-8 m^2) by ~1e-21, below what a cost-based
+    stopping test at ftol ~1e-12 (or scipy's xtol) can resolve. Both solvers
+    stop within ~1e-7 of each other in beta, which is 1e-5 of the statistical
+    uncertainty. So: costs to 1e-8 relative, the fitted residual vectors to
+    1e-5 of their norm (|J dx| << |r|) and parameters to 1e-4 relative.
+    """
+    x = np.asarray(res.x)
+    assert float(res.cost) == pytest.approx(ref.cost, rel=1e-8)
+    J = np.asarray(jax.jacfwd(fn)(jnp.asarray(ref.x), args))[: ref.fun.shape[0]]
+    assert np.linalg.norm(J @ (x - ref.x)) < 1e-5 * np.linalg.norm(ref.fun)
+    np.testing.assert_allclose(x, ref.x, rtol=1e-4, atol=1e-6)
+    r_lib = np.asarray(fn(jnp.asarray(x), args))[: ref.fun.shape[0]]
+    np.testing.assert_allclose(r_lib, ref.fun, atol=1e-5 * np.linalg.norm(ref.fun))
+
+
+def test_face_residuals_mask_zeroes_samples():
+    p, rot, n0 = _face_args(7)
+    mask = np.ones(p.shape[0], bool)
+    mask[-5:] = False
+    p_bad = p.copy()
+    p_bad[-5:] += 1.0  # garbage where masked
+    args = (jnp.asarray(n0), jnp.asarray(p_bad), jnp.asarray(rot), jnp.asarray(mask))
+    x0 = np.array([0.0, 0.0, D_FACE, R_TRUE, L_TRUE])
+    r = np.asarray(E.face_residuals(jnp.asarray(x0), args))
+    assert np.all(r[-5:] == 0.0)
+    res = face_solve(x0, args)
+    args_ref = (jnp.asarray(n0), jnp.asarray(p[:-5]), jnp.asarray(rot[:-5]), jnp.ones(p.shape[0] - 5, bool))
+    ref = _scipy(E.face_residuals, x0, args_ref)
+    _compare_ill_conditioned(res, ref, E.face_residuals, args_ref)
+
+
+def _geom():
+    return E.PegPlane(
+        n=jnp.asarray(N_FACE), d=jnp.asarray(D_FACE), R=jnp.asarray(R_TRUE), L=jnp.asarray(L_TRUE)
+    )
+
+
+def _hole_centre_np(cu, cv):
+    e1, e2 = (np.asarray(x) for x in tangent_basis(jnp.asarray(N_FACE)))
+    return D_FACE * N_FACE + cu * e1 + cv * e2
+
+
+wall_solve = _solver(E.wall_residuals)
+inserted_solve = _solver(E.inserted_residuals)
+
+
+@pytest.mark.parametrize("seed", [8, 9])
+def test_wall_residuals_vs_scipy(seed):
+    rng = np.random.default_rng(seed)
+    cu, cv, Rh = 0.013, -0.007, 1.02 * R_TRUE
+    c = _hole_centre_np(cu, cv)
+    p, rot = H.wall_window(rng, N_FACE, c, R_TRUE, L_TRUE, Rh, noise=2e-5)
+    # noise-free version of the fixture: residual exactly zero at the truth
+    p0, rot0 = H.wall_window(np.random.default_rng(seed), N_FACE, c, R_TRUE, L_TRUE, Rh)
+    mask = jnp.ones(p.shape[0], bool)
+    r0 = np.asarray(E.wall_residuals(jnp.array([cu, cv, Rh]), (_geom(), jnp.asarray(p0), jnp.asarray(rot0), mask)))
+    np.testing.assert_allclose(r0, 0.0, atol=1e-13)
+    args = (_geom(), jnp.asarray(p), jnp.asarray(rot), mask)
+    x0 = np.array([cu + 2e-3, cv - 1e-3, R_TRUE / 0.97])
+    res = wall_solve(x0, args)
+    ref = _scipy(E.wall_residuals, x0, args)
+    assert int(res.status) == CONVERGED
+    _compare(res, ref)
+    np.testing.assert_allclose(res.x, [cu, cv, Rh], atol=2e-4)
+
+
+def test_inserted_residuals_vs_scipy():
+    rng = np.random.default_rng(10)
+    cu, cv = -0.004, 0.009
+    c = _hole_centre_np(cu, cv)
+    p, rot = H.inserted_window(rng, N_FACE, c, L_TRUE, offset=(0.0, 0.0), noise=2e-5)
+    args = (_geom(), jnp.asarray(p), jnp.asarray(rot), jnp.ones(p.shape[0], bool))
+    x0 = np.array([0.0, 0.0])
+    res = inserted_solve(x0, args)
+    ref = _scipy(E.inserted_residuals, x0, args)
+    assert int(res.status) == CONVERGED
+    _compare(res, ref)
+    np.testing.assert_allclose(res.x, [cu, cv], atol=2e-5)
+    # linear least squares in (cu, cv): the answer is the mean lateral position of b
+    e1, e2 = (np.asarray(x) for x in tangent_basis(jnp.asarray(N_FACE)))
+    b = p + L_TRUE * rot[:, :, 2]
+    np.testing.assert_allclose(res.x, [np.mean(b @ e1), np.mean(b @ e2)], rtol=1e-9, atol=1e-12)
+
+
+# ---------------------------------------------------------------------------
+# batching
+# ---------------------------------------------------------------------------
+
+
+def test_vmap_batch_of_64_equals_loop_and_scipy():
+    rng = np.random.default_rng(11)
+    B = 64
+    ts, ys, x0s = [], [], []
+    for _ in range(B):
+        truth = (rng.uniform(1.0, 4.0), rng.uniform(0.5, 2.0), rng.uniform(-1.0, 1.0))
+        t, y = exp_data(rng, truth=truth, noise=rng.uniform(0.002, 0.05))
+        ts.append(t)
+        ys.append(y)
+        x0s.append(np.array(truth) * rng.uniform(0.5, 1.5, size=3) + rng.normal(0, 0.1, size=3))
+    T, Y, X0 = jnp.stack(ts), jnp.stack(ys), jnp.asarray(np.array(x0s))
+    batched = jax.jit(jax.vmap(lambda x0, t, y: levenberg_marquardt(exp_residuals, x0, (t, y))))(X0, T, Y)
+    its = np.asarray(batched.iterations)
+    assert its.min() < its.max()  # lanes really stop at different iterations
+    for i in range(B):
+        single = exp_solve(X0[i], (T[i], Y[i]))
+        np.testing.assert_allclose(batched.x[i], single.x, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(float(batched.cost[i]), float(single.cost), rtol=1e-12)
+        assert int(batched.iterations[i]) == int(single.iterations)
+        assert int(batched.status[i]) == int(single.status) == CONVERGED
+        ref = _scipy(exp_residuals, X0[i], (T[i], Y[i]))
+        _compare(single, ref)
+
+
+# ---------------------------------------------------------------------------
+# condition number and covariance
+# ---------------------------------------------------------------------------
+
+
+def test_condition_number_vs_numpy():
+    rng = np.random.default_rng(12)
+    for _ in range(20):
+        J = rng.normal(size=(30, 5)) * 10.0 ** rng.uniform(-6, 3, size=5)
+        Js = J / np.linalg.norm(J, axis=0)
+        assert float(condition_number(jnp.asarray(J))) == pytest.approx(np.linalg.cond(Js), rel=1e-9)
+    # invariance to column scaling
+    J = rng.normal(size=(10, 3))
+    c1 = float(condition_number(jnp.asarray(J)))
+    c2 = float(condition_number(jnp.asarray(J * np.array([1e-8, 1.0, 1e6]))))
+    assert c1 == pytest.approx(c2, rel=1e-9)
+    # nearly collinear but full rank: large and finite
+    J = rng.normal(size=(20, 3))
+    J[:, 2] = J[:, 0] + 1e-6 * rng.normal(size=20)
+    c = float(condition_number(jnp.asarray(J)))
+    assert np.isfinite(c) and c == pytest.approx(np.linalg.cond(J / np.linalg.norm(J, axis=0)), rel=1e-6)
+
+
+def test_condition_number_rank_deficient_is_inf():
+    rng = np.random.default_rng(13)
+    J = rng.normal(size=(20, 4))
+    J[:, 3] = 2.0 * J[:, 0] - 0.5 * J[:, 1]
+    assert float(condition_number(jnp.asarray(J))) == np.inf
+    J2 = rng.normal(size=(20, 3))
+    J2[:, 1] = 0.0  # zero column
+    assert float(condition_number(jnp.asarray(J2))) == np.inf
+    J3 = np.tile(rng.normal(size=(20, 1)), (1, 3)) * np.array([1.0, 3.0, -7.0])
+    assert float(condition_number(jnp.asarray(J3))) == np.inf
+
+
+# regression: condition_number of an (M < P) Jacobian used to be finite
+def test_condition_number_fewer_rows_than_columns_is_inf():
+    rng = np.random.default_rng(13)
+    J = rng.normal(size=(2, 3))
+    assert float(condition_number(jnp.asarray(J))) == np.inf
+
+
+def test_result_cond_and_jac_at_solution():
+    rng = np.random.default_rng(14)
+    pts = circle_data(rng)
+    res = circle_solve(np.array([0.0, 0.0, 1.0]), pts)
+    J = np.asarray(jax.jacfwd(circle_residuals)(res.x, pts))
+    np.testing.assert_allclose(np.asarray(res.jac), J, rtol=1e-10, atol=1e-12)
+    assert float(res.cond) == pytest.approx(np.linalg.cond(J / np.linalg.norm(J, axis=0)), rel=1e-9)
+
+
+def test_gauss_newton_covariance_vs_numpy():
+    rng = np.random.default_rng(15)
+    pts = circle_data(rng)
+    x0 = np.array([0.0, 0.0, 1.0])
+    res = circle_solve(x0, pts)
+    ref = _scipy(circle_residuals, x0, pts)
+    m, P = pts.shape[0], 3
+    s2 = 2.0 * ref.cost / (m - P)
+    cov_ref = s2 * np.linalg.inv(ref.jac.T @ ref.jac)
+    cov, s = gauss_newton_covariance(res, m)
+    np.testing.assert_allclose(np.asarray(cov), cov_ref, rtol=1e-6)
+    assert float(s) == pytest.approx(np.sqrt(s2), rel=1e-8)
+    # masked residuals: n_active counts only the live ones
+    cov2, s_2 = gauss_newton_covariance(res, m - 10)
+    assert float(s_2) == pytest.approx(np.sqrt(2.0 * ref.cost / (m - 10 - P)), rel=1e-8)
+
+
+def test_gauss_newton_covariance_vs_monte_carlo():
+    """Spread of 400 fits over noise realisations vs the GN covariance (diagonal within 20 %)."""
+    rng = np.random.default_rng(16)
+    m, K, noise = 40, 400, 0.05
+    phi = rng.uniform(0.0, 1.5 * np.pi, size=m)
+    clean = np.column_stack([1.0 + 3.0 * np.cos(phi), -2.0 + 3.0 * np.sin(phi)])
+    batch = jnp.asarray(clean[None] + noise * rng.normal(size=(K, m, 2)))
+    fits = jax.jit(jax.vmap(lambda pts: levenberg_marquardt(circle_residuals, jnp.array([0.5, -1.5, 2.5]), pts)))(
+        batch
+    )
+    st = np.asarray(fits.status)
+    # see test_converged_circle_fit_not_reported_stalled: ~2 % of these lanes are
+    # reported STALLED at the minimum; all must at least be finite and at the minimum
+    assert np.all((st == CONVERGED) | (st == STALLED))
+    assert np.mean(st == CONVERGED) > 0.9
+    for k in np.where(st != CONVERGED)[0][:3]:
+        ref = _scipy(circle_residuals, np.array([0.5, -1.5, 2.5]), batch[k])
+        np.testing.assert_allclose(fits.x[k], ref.x, rtol=1e-8)
+    xs = np.asarray(fits.x)
+    emp = np.cov(xs.T)
+    covs, ss = jax.vmap(lambda r: gauss_newton_covariance(r, m))(fits)
+    gn = np.mean(np.asarray(covs), axis=0)
+    # sampling error of a variance from 400 draws ~ sqrt(2/400) = 7 %
+    np.testing.assert_allclose(np.diag(emp), np.diag(gn), rtol=0.2)
+    assert np.mean(np.asarray(ss)) == pytest.approx(noise, rel=0.05)
+
+
+def _stalled_circle_case():
+    # lane 104 of the Monte-Carlo batch above (same seed and construction)
+    rng = np.random.default_rng(16)
+    m, K = 40, 400
+    phi = rng.uniform(0.0, 1.5 * np.pi, size=m)
+    clean = np.column_stack([1.0 + 3.0 * np.cos(phi), -2.0 + 3.0 * np.sin(phi)])
+    batch = clean[None] + 0.05 * rng.normal(size=(K, m, 2))
+    return jnp.asarray(batch[104]), np.array([0.5, -1.5, 2.5])
+
+
+def test_stalled_circle_case_is_at_the_minimum():
+    """The lane below does reach scipy's minimum (so STALLED is a mislabel, not a failure)."""
+    pts, x0 = _stalled_circle_case()
+    res = circle_solve(x0, pts)
+    ref = _scipy(circle_residuals, x0, pts)
+    _compare(res, ref, x_rtol=1e-9)
+    assert float(res.cost) <= ref.cost * (1 + 1e-14)
+
+
+# regression: a converged circle fit used to be reported STALLED (rejected step lost in rounding)
+def test_converged_circle_fit_not_reported_stalled():
+    pts, x0 = _stalled_circle_case()
+    res = circle_solve(x0, pts)
+    assert int(res.status) == CONVERGED
+
+
+# ---------------------------------------------------------------------------
+# NaN safety
+# ---------------------------------------------------------------------------
+
+
+def sqrt_problem(x, args):
+    return jnp.stack([jnp.sqrt(x[0]) - 0.1, x[1] - 1.0])
+
+
+def sqrt_boundary_problem(x, args):
+    # minimum on the boundary x0 = 0 of the domain; outside it the residual is NaN
+    return jnp.stack([jnp.sqrt(x[0]) + 0.1, x[1] - 1.0])
+
+
+def log_problem(x, args):
+    return jnp.stack([jnp.log(x[0]) + 2.0, 3.0 * (x[1] - x[0])])
+
+
+sqrt_solve = _solver(sqrt_problem)
+
+
+def test_nan_region_is_stepped_around():
+    # The Gauss-Newton step from x0 = 1 lands at x0 = -0.8 (NaN): it must be rejected.
+    res = sqrt_solve(np.array([1.0, 0.0]), None)
+    assert int(res.status) == CONVERGED
+    np.testing.assert_allclose(res.x, [0.01, 1.0], rtol=1e-8)
+    assert np.isfinite(float(res.cost)) and np.all(np.isfinite(np.asarray(res.jac)))
+    ref = _scipy(sqrt_problem, np.array([0.02, 0.0]), None)  # scipy has no NaN guard: start closer
+    np.testing.assert_allclose(res.x, ref.x, rtol=1e-8)
+
+    res = _solver(log_problem)(np.array([3.0, 0.0]), None)
+    assert int(res.status) == CONVERGED
+    np.testing.assert_allclose(res.x, [np.exp(-2.0)] * 2, rtol=1e-8)
+
+
+def test_nan_at_boundary_minimum_finite_status():
+    res = _solver(sqrt_boundary_problem, max_iter=100)(np.array([1.0, 0.0]), None)
+    assert int(res.status) in (CONVERGED, MAX_ITERATIONS, STALLED)
+    assert np.all(np.isfinite(np.asarray(res.x))) and np.isfinite(float(res.cost))
+    assert 0.0 <= float(res.x[0]) < 1e-3
+    # progress, though not necessarily convergence in x1: near x0 = 0 the
+    # sqrt's derivative blows up and every full step in x0 lands in the NaN region
+    assert float(res.cost) < 0.5 * (1.1**2 + 1.0)
+
+
+@pytest.mark.parametrize("x0", [[np.nan, 0.0], [np.inf, 0.0], [-1.0, 0.0]])
+def test_nonfinite_start_is_reported(x0):
+    res = sqrt_solve(np.array(x0), None)  # no exception
+    assert int(res.status) == NONFINITE
+    assert np.isfinite(float(res.cond)) or float(res.cond) == np.inf
+
+
+def test_nonfinite_only_for_nonfinite_start_in_batch():
+    X0 = jnp.array([[1.0, 0.0], [np.nan, 0.0], [4.0, 3.0], [-2.0, 0.0], [0.5, -1.0]])
+    out = jax.jit(jax.vmap(lambda x0: levenberg_marquardt(sqrt_problem, x0, None)))(X0)
+    st = np.asarray(out.status)
+    np.testing.assert_array_equal(st == NONFINITE, [False, True, False, True, False])
+    for i in (0, 2, 4):
+        assert st[i] == CONVERGED
+        np.testing.assert_allclose(out.x[i], [0.01, 1.0], rtol=1e-8)
+
+
+# ---------------------------------------------------------------------------
+# fit_face_windows
+# ---------------------------------------------------------------------------
+
+N_WIN, M_WIN, M_PAD = 10, 50, 6
+FACE_NOISE = 2e-5
+
+
+def _face_truths(rng):
+    out = []
+    for _ in range(N_WIN + 1):
+        n = H.random_unit(rng)
+        while n[2] < 0.3:  # roughly upward faces, any tilt of up to ~70 deg
+            n = H.random_unit(rng)
+        out.append((n, rng.uniform(-0.1, 0.1), rng.uniform(0.008, 0.025), rng.uniform(0.06, 0.15)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def face_batch():
+    """10 face windows (50 samples, tilt 5-30 deg, azimuth sweeping 360 deg) + 1 constant-tilt window.
+
+    Every window is padded with 6 masked garbage samples. The tilt range and
+    sample count are chosen so that R and L are identifiable at 2e-5 m noise:
+    the Cramer-Rao standard deviations (from the analytic Jacobian) are
+    <= 0.6 % for R and L and < 0.03 deg for the normal, so the 3 % / 0.5 deg
+    acceptance bounds are >= 5 sigma. (With 25 samples at 5-20 deg, the
+    bound on R is ~1.5 %: 3 % would be a 2-sigma test.)
+    """
+    rng = np.random.default_rng(17)
+    truths = _face_truths(rng)
+    P, ROT, MASK, data = [], [], [], []
+    for w, (n, d, R, L) in enumerate(truths):
+        const = w == N_WIN
+        p, rot = H.face_window(
+            rng, n, d, R, L, m=M_WIN, tilt_deg=(5.0, 30.0), azimuth_span_deg=360.0, slide=0.02,
+            tilt_cycles=3.5, noise=FACE_NOISE, constant_tilt=const,
+        )
+        data.append((p, rot))
+        pad_p = rng.uniform(-1, 1, size=(M_PAD, 3))
+        pad_r = np.array([H.random_rotation(rng) for _ in range(M_PAD)])
+        P.append(np.concatenate([p, pad_p]))
+        ROT.append(np.concatenate([rot, pad_r]))
+        MASK.append(np.r_[np.ones(M_WIN, bool), np.zeros(M_PAD, bool)])
+    win = E.Windows(p=jnp.asarray(np.array(P)), rot=jnp.asarray(np.array(ROT)), mask=jnp.asarray(np.array(MASK)))
+    fit, normals = E.fit_face_windows(win)
+    return truths, data, fit, np.asarray(normals)
+
+
+def test_fit_face_windows_recovers_truth(face_batch):
+    truths, data, fit, normals = face_batch
+    theta = np.asarray(fit.theta)
+    for w in range(N_WIN):
+        n, d, R, L = truths[w]
+        assert int(fit.status[w]) == CONVERGED, w
+        ang = np.rad2deg(np.arccos(np.clip(normals[w] @ n, -1, 1)))
+        assert ang < 0.5, (w, ang)
+        assert abs(theta[w, 3] / R - 1) < 0.03, (w, theta[w, 3], R)
+        assert abs(theta[w, 4] / L - 1) < 0.03, (w, theta[w, 4], L)
+        assert np.linalg.norm(normals[w]) == pytest.approx(1.0, abs=1e-14)
+        # rms ~ noise (noise of positions projected on n, dof-corrected)
+        assert 0.6 * FACE_NOISE < float(fit.rms[w]) < 1.5 * FACE_NOISE
+
+
+def test_fit_face_windows_matches_scipy(face_batch):
+    """Independent NumPy model + scipy lm from the truth: the library reaches the same cost."""
+    truths, data, fit, normals = face_batch
+    theta = np.asarray(fit.theta)
+    for w in range(N_WIN):
+        n, d, R, L = truths[w]
+        p, rot = data[w]
+        Q = H.frame_with_z(n)
+        res_fn, jac_fn = H.np_face_model(Q, p, rot)
+        ref = least_squares(res_fn, np.array([0.0, 0.0, d, R, L]), jac=jac_fn, **SCIPY_TOL)
+        # library solution evaluated in the NumPy model
+        nl = normals[w]
+        a = rot[:, :, 2]
+        na = a @ nl
+        r_lib = (p + theta[w, 4] * a) @ nl - theta[w, 2] - theta[w, 3] * np.sqrt(1 - na * na)
+        cost_lib = 0.5 * np.sum(r_lib**2)
+        assert cost_lib == pytest.approx(ref.cost, rel=1e-6), w
+        # and its own rms is consistent with that cost
+        assert float(fit.rms[w]) == pytest.approx(np.sqrt(2 * cost_lib / (M_WIN - 5)), rel=1e-6)
+        # same minimum: the normals agree closely too
+        n_ref = Q @ H._chart(ref.x[:2])[0]
+        assert np.rad2deg(np.arccos(np.clip(n_ref @ nl, -1, 1))) < 1e-3
+
+
+def test_fit_face_windows_constant_tilt_is_ill_conditioned(face_batch):
+    truths, data, fit, normals = face_batch
+    conds = np.asarray(fit.cond)
+    assert conds[N_WIN] > 1e3
+    # the well-posed windows are much better conditioned than that
+    assert np.all(np.asarray(conds[:N_WIN]) < 1e4)
+    # no NaN, whatever the conditioning
+    assert np.all(np.isfinite(np.asarray(fit.theta)))
+    assert int(fit.status[N_WIN]) != NONFINITE
