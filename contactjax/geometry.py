@@ -43,15 +43,16 @@ def tangent_basis(n: Float[Array, "3"]) -> tuple[Float[Array, "3"], Float[Array,
 def normal_from_angles(
     beta: Float[Array, "2"], n0: Float[Array, "3"]
 ) -> Float[Array, "3"]:
-    """Unit normal from two angles ``beta`` (rad) about a reference normal ``n0``.
+    """Unit normal from two tilt coordinates ``beta`` about a reference normal ``n0``.
 
-    ``n = normalize(n0 + tan(beta1) e1 + tan(beta2) e2)`` with ``(e1, e2)`` the
-    tangent basis of ``n0``: ``beta = 0`` gives ``n0`` and ``beta_i`` is the tilt
-    (rad) of ``n`` from ``n0`` toward ``e_i``. Smooth for ``|beta_i| < pi/2``,
-    with no pole near the solution, which keeps Levenberg–Marquardt well posed.
+    ``n = normalize(n0 + beta1 e1 + beta2 e2)`` with ``(e1, e2)`` the tangent basis
+    of ``n0`` (gnomonic chart): ``beta = 0`` gives ``n0`` and ``atan(beta_i)`` is the
+    tilt (rad) of ``n`` from ``n0`` toward ``e_i`` (``beta_i`` ~ that angle when
+    small). Smooth and single-valued for every ``beta``, always in the hemisphere
+    of ``n0``, with no pole, which keeps Levenberg–Marquardt well posed.
     """
     e1, e2 = tangent_basis(n0)
-    v = n0 + jnp.tan(beta[0]) * e1 + jnp.tan(beta[1]) * e2
+    v = n0 + beta[0] * e1 + beta[1] * e2
     return v / jnp.linalg.norm(v)
 
 
@@ -59,7 +60,7 @@ def angles_from_normal(n: Float[Array, "3"], n0: Float[Array, "3"]) -> Float[Arr
     """Inverse of :func:`normal_from_angles` (for ``n`` in the hemisphere of ``n0``)."""
     e1, e2 = tangent_basis(n0)
     s = jnp.dot(n, n0)
-    return jnp.arctan2(jnp.stack([jnp.dot(n, e1), jnp.dot(n, e2)]), s)
+    return jnp.stack([jnp.dot(n, e1), jnp.dot(n, e2)]) / s
 
 
 def safe_sqrt(x: Float[Array, "..."], eps: float = 1e-30) -> Float[Array, "..."]:

@@ -110,6 +110,10 @@ FACE_EDGE_BOUNDARY = (0.55 * _MM, 0.8 * _MM)
 FACE_EDGE_FAR = (3.0 * _MM, 15.0 * _MM)
 #: face: interior margin targets (m)
 FACE_EDGE_MID = (2.0 * _MM, 12.0 * _MM)
+#: face: amplitude of the operator's rocking of the peg on its rim (rad)
+FACE_ROCK_AMP = (3.0 * _DEG, 4.5 * _DEG)
+#: face: rocking frequency (Hz)
+FACE_ROCK_HZ = (0.5, 1.0)
 #: face: tilt at a face <-> tilted-entry boundary (rad)
 FACE_ENTRY_TILT = (3.0 * _DEG, 4.0 * _DEG)
 
@@ -718,6 +722,12 @@ class _FaceSegment(_Segment):
             beta_s=beta_s, dbeta=dbeta, d_s=d_s, d_e=d_e, d_mid=rng.uniform(-30, 30) * _DEG,
             m_s=m_s, m_e=m_e, m_mid=rng.uniform(*FACE_EDGE_MID),
             th_s=th_s, th_e=th_e, th_mid=rng.uniform(*FACE_TILT_MID), al_s=al_s, dal=dal,
+            # the operator rocks the peg on its rim while sliding (the anticipated
+            # path that makes R and L observable): a tilt oscillation that vanishes
+            # with zero slope at both ends of the segment
+            rock_amp=rng.uniform(*FACE_ROCK_AMP),
+            rock_cycles=max(1.0, round(T * rng.uniform(*FACE_ROCK_HZ))),
+            rock_phase=rng.uniform(0, np.pi),
         )
         psi_e = beta_e + np.pi + d_e
         al_e = al_s + dal
@@ -732,6 +742,10 @@ class _FaceSegment(_Segment):
         psi = beta + np.pi + delta
         marg = (1 - w) * (P["m_s"] + (P["m_e"] - P["m_s"]) * m) + w * P["m_mid"]
         th = (1 - w) * (P["th_s"] + (P["th_e"] - P["th_s"]) * m) + w * P["th_mid"]
+        # one-sided (adds tilt only) so the tilt stays within FACE_TILT without clipping
+        th = th + w * P.get("rock_amp", 0.0) * np.sin(
+            np.pi * P.get("rock_cycles", 0.0) * s + P.get("rock_phase", 0.0)
+        ) ** 2
         al = P["al_s"] + P["dal"] * m
         return beta, psi, marg, th, al
 

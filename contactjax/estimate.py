@@ -1,0 +1,332 @@
+"""Multiple-model estimation over moving windows.
+
+Every contact model is fitted to every data window by Levenberg–Marquardt in
+one jit-compiled call (``vmap`` over windows, one call per model inside the
+same ``jit``). Windows are given in seconds and centred on each analysis
+sample; windows that reach past the trial's ends are masked, never dropped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from . import contacts
+from .geometry import normal_from_angles, quat_to_rotmat, safe_sqrt, tangent_basis
+from .io import Trial
+from .lm import levenberg_marquardt
+
+
+@dataclass(frozen=True)
+class Poses:
+    """Poses at the analysis rate.
+
+    ``t`` (N,) s, ``p`` (N, 3) m, ``rot`` (N, 3, 3) tool-to-world; ``sample_to_pose``
+    (T,) maps each sample of the original trial to its analysis sample;
+    ``block`` is the number of original samples averaged into one.
+    """
+
+    t: np.ndarray
+    p: np.ndarray
+    rot: np.ndarray
+    sample_to_pose: np.ndarray
+    block: int
+    valid: np.ndarray | None = None
+
+    @property
+    def n_valid(self) -> int:
+        return int(self.t.shape[0] if self.valid is None else self.valid.sum())
+
+    @property
+    def rate(self) -> float:
+        return float(1.0 / np.median(np.diff(self.t[: self.n_valid])))
+
+
+def bucket_size(n: int, step: int = 256) -> int:
+    """Padded length for ``n`` samples: the next multiple of ``step``, so trials of
+    similar length share one compiled program."""
+    return int(step * max(1, -(-n // step)))
+
+
+def pad_poses(poses: Poses, n_pad: int) -> Poses:
+    """Pad poses to ``n_pad`` samples by repeating the last one; ``valid`` marks real samples."""
+    n = poses.t.shape[0]
+    k = n_pad - n
+    dt = float(np.median(np.diff(poses.t))) if n > 1 else 1.0
+    t = np.concatenate([poses.t, poses.t[-1] + dt * np.arange(1, k + 1)])
+    p = np.concatenate([poses.p, np.repeat(poses.p[-1:], k, axis=0)])
+    rot = np.concatenate([poses.rot, np.repeat(poses.rot[-1:], k, axis=0)])
+    valid = np.arange(n_pad) < n
+    return Poses(t=t, p=p, rot=rot, sample_to_pose=poses.sample_to_pose, block=poses.block, valid=valid)
+
+
+def _average_quaternions(q: np.ndarray) -> np.ndarray:
+    """Mean of (B, k, 4) quaternions per block, signs aligned to each block's first."""
+    sign = np.sign(np.sum(q * q[:, :1, :], axis=-1, keepdims=True))
+    sign[sign == 0] = 1.0
+    m = np.mean(q * sign, axis=1)
+    return m / np.linalg.norm(m, axis=-1, keepdims=True)
+
+
+def prepare_poses(trial: Trial, max_rate: float = 50.0) -> Poses:
+    """Block-average a trial down to at most ``max_rate`` Hz (noise falls as 1/sqrt(block)).
+
+    Trials at or below ``max_rate`` are kept as they are, so 25 Hz and 1 kHz
+    data give windows with comparable sample counts. The last partial block is
+    averaged over what it has, never dropped.
+    """
+    t = np.asarray(trial.t, float)
+    rate = 1.0 / np.median(np.diff(t))
+    block = max(1, int(np.floor(rate / max_rate + 1e-9)))
+    T = t.shape[0]
+    nb = int(np.ceil(T / block))
+    pad = nb * block - T
+    idx = np.concatenate([np.arange(T), np.full(pad, T - 1)]).reshape(nb, block)
+    valid = np.concatenate([np.ones(T), np.zeros(pad)]).reshape(nb, block)
+    w = valid / valid.sum(axis=1, keepdims=True)
+    tb = np.sum(t[idx] * w, axis=1)
+    pb = np.einsum("bk,bkj->bj", w, trial.position[idx])
+    q = trial.quaternion[idx]
+    qb = _average_quaternions(np.where(valid[..., None] > 0, q, q[:, :1, :]))
+    rot = np.asarray(quat_to_rotmat(jnp.asarray(qb)))
+    return Poses(t=tb, p=pb, rot=rot, sample_to_pose=np.arange(T) // block, block=block)
+
+
+def window_indices(n: int, half: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (n, 2 half + 1) of the window centred on each sample, and its validity mask."""
+    offs = np.arange(-half, half + 1)
+    idx = np.arange(n)[:, None] + offs[None, :]
+    mask = (idx >= 0) & (idx < n)
+    return np.clip(idx, 0, n - 1), mask
+
+
+class Windows(eqx.Module):
+    """Window data: ``p`` (W, M, 3), ``rot`` (W, M, 3, 3), ``mask`` (W, M) bool."""
+
+    p: Float[Array, "W M 3"]
+    rot: Float[Array, "W M 3 3"]
+    mask: Bool[Array, "W M"]
+
+
+def make_windows(poses: Poses, window_s: float) -> Windows:
+    """Windows of ``window_s`` seconds centred on every analysis sample."""
+    half = max(2, int(round(0.5 * window_s * poses.rate)))
+    idx, mask = window_indices(poses.t.shape[0], half)
+    if poses.valid is not None:
+        mask = mask & poses.valid[idx]
+    return Windows(p=jnp.asarray(poses.p[idx]), rot=jnp.asarray(poses.rot[idx]), mask=jnp.asarray(mask))
+
+
+class WindowFit(eqx.Module):
+    """Per-window fit of one model: parameters, RMS residual (m), condition number, status."""
+
+    theta: Float[Array, "W P"]
+    rms: Float[Array, " W"]
+    cond: Float[Array, " W"]
+    status: Int[Array, " W"]
+    iterations: Int[Array, " W"]
+
+
+def _rms(cost, n_res, n_par):
+    return jnp.sqrt(2.0 * cost / jnp.maximum(n_res - n_par, 1.0))
+
+
+# --------------------------------------------------------------------------- face model (pass 1)
+
+
+def face_residuals(theta, args):
+    """Model 2 with free plane, radius and length: theta = [beta1, beta2, d, R, L]."""
+    n0, p, rot, mask = args
+    n = normal_from_angles(theta[:2], n0)
+    r = jax.vmap(contacts.face_gap, in_axes=(0, 0, None, None, None, None))(
+        p, rot, n, theta[2], theta[3], theta[4]
+    )
+    return jnp.where(mask, r, 0.0)
+
+
+def _cone_normals(n0: Float[Array, "3"], angles_deg=(0.0, 10.0, 20.0), n_az: int = 6):
+    e1, e2 = tangent_basis(n0)
+    out = [n0]
+    for ang in angles_deg[1:]:
+        for k in range(n_az):
+            phi = 2 * np.pi * k / n_az + (0.5 * np.pi / n_az if ang > 10 else 0.0)
+            a = np.deg2rad(ang)
+            out.append(jnp.cos(a) * n0 + jnp.sin(a) * (np.cos(phi) * e1 + np.sin(phi) * e2))
+    return jnp.stack(out)
+
+
+def face_linear_init(n, p, rot, mask):
+    """For a fixed normal the face gap is linear in (L, R, d): solve it exactly.
+
+    Returns ``(theta0 = [0, 0, d, R, L], sum of squared residuals)``.
+    """
+    a = rot[:, :, 2] if rot.ndim == 4 else rot[:, :, 2]
+    na = a @ n
+    X = jnp.stack([na, -safe_sqrt(1.0 - na * na), -jnp.ones_like(na)], axis=-1)
+    y = -(p @ n)
+    w = mask.astype(X.dtype)
+    A = (X * w[:, None]).T @ X + 1e-18 * jnp.eye(3)
+    rhs = (X * w[:, None]).T @ y
+    sol = jnp.linalg.solve(A, rhs)
+    res = (X @ sol - y) * w
+    L, R, d = sol
+    return jnp.stack([0.0, 0.0, d, R, L]), jnp.sum(res * res)
+
+
+def fit_face_window(p, rot, mask, max_iter: int = 30):
+    """Fit model 2 (free plane) to one window; multi-start over a cone of normals."""
+    a_mean = jnp.sum(rot[:, :, 2] * mask[:, None], axis=0)
+    n_c = -a_mean / jnp.linalg.norm(a_mean)
+    cands = _cone_normals(n_c)
+    thetas, sse = jax.vmap(lambda n: face_linear_init(n, p, rot, mask))(cands)
+    k = jnp.argmin(jnp.where(jnp.isfinite(sse), sse, jnp.inf))
+    n0, theta0 = cands[k], thetas[k]
+    res = levenberg_marquardt(face_residuals, theta0, (n0, p, rot, mask), max_iter=max_iter)
+    m = jnp.sum(mask)
+    return res, n0, _rms(res.cost, m, 5)
+
+
+@partial(jax.jit, static_argnames=("max_iter",))
+def fit_face_windows(win: Windows, max_iter: int = 30):
+    """Model 2 with free plane/R/L on every window (pass 1).
+
+    **Returns:** ``(WindowFit, normals (W, 3))`` with ``theta = [beta1, beta2, d, R, L]``
+    relative to each window's reference normal, and the fitted unit normals.
+    """
+    res, n0, rms = jax.vmap(lambda p, r, m: fit_face_window(p, r, m, max_iter))(
+        win.p, win.rot, win.mask
+    )
+    normals = jax.vmap(normal_from_angles)(res.x[:, :2], n0)
+    fit = WindowFit(theta=res.x, rms=rms, cond=res.cond, status=res.status, iterations=res.iterations)
+    return fit, normals
+
+
+# --------------------------------------------------------------------------- hole models (pass 2)
+
+
+class PegPlane(eqx.Module):
+    """Fixed common parameters after pass 1: unit normal ``n``, offset ``d`` (m), ``R``, ``L`` (m)."""
+
+    n: Float[Array, "3"]
+    d: Float[Array, ""]
+    R: Float[Array, ""]
+    L: Float[Array, ""]
+
+
+def hole_centre(geom: PegPlane, cu, cv):
+    """Hole centre on the face from in-plane coordinates (m) in the face's tangent basis."""
+    e1, e2 = tangent_basis(geom.n)
+    return geom.d * geom.n + cu * e1 + cv * e2
+
+
+def wall_residuals(theta, args):
+    """Model 3 with fixed plane/peg: theta = [cu, cv, Rh]; residual radial(A) - Rh."""
+    geom, p, rot, mask = args
+    c = hole_centre(geom, theta[0], theta[1])
+    r = jax.vmap(contacts.wall_gap, in_axes=(0, 0, None, None, None, None, None))(
+        p, rot, geom.n, c, geom.R, geom.L, theta[2]
+    )
+    return jnp.where(mask, r, 0.0)
+
+
+def inserted_residuals(theta, args):
+    """Model 4 with fixed plane/peg: theta = [cu, cv]; residual = lateral offset of b (2 per sample)."""
+    geom, p, rot, mask = args
+    c = hole_centre(geom, theta[0], theta[1])
+    e1, e2 = tangent_basis(geom.n)
+    b = p + geom.L * rot[:, :, 2]
+    lat = jax.vmap(contacts.lateral, in_axes=(0, None, None))(b, geom.n, c)
+    r = jnp.stack([lat @ e1, lat @ e2], axis=-1)
+    return jnp.where(mask[:, None], r, 0.0).reshape(-1)
+
+
+def _lateral_mean(geom: PegPlane, p, rot, mask):
+    e1, e2 = tangent_basis(geom.n)
+    b = p + geom.L * rot[:, :, 2]
+    w = mask / jnp.maximum(jnp.sum(mask), 1)
+    bm = jnp.sum(b * w[:, None], axis=0)
+    return jnp.dot(bm, e1), jnp.dot(bm, e2)
+
+
+@partial(jax.jit, static_argnames=("max_iter",))
+def fit_hole_windows(win: Windows, geom: PegPlane, rh_ratio: float = 0.97, max_iter: int = 20):
+    """Models 3 and 4 with the plane, R and L fixed, on every window (pass 2).
+
+    **Returns:** ``(wall WindowFit with theta=[cu, cv, Rh], inserted WindowFit with theta=[cu, cv])``.
+    """
+
+    def one(p, rot, mask):
+        cu, cv = _lateral_mean(geom, p, rot, mask)
+        m = jnp.sum(mask)
+        r3 = levenberg_marquardt(
+            wall_residuals, jnp.stack([cu, cv, geom.R / rh_ratio]), (geom, p, rot, mask), max_iter=max_iter
+        )
+        r4 = levenberg_marquardt(
+            inserted_residuals, jnp.stack([cu, cv]), (geom, p, rot, mask), max_iter=max_iter
+        )
+        return r3, _rms(r3.cost, m, 3), r4, _rms(r4.cost, 2 * m, 2)
+
+    r3, rms3, r4, rms4 = jax.vmap(one)(win.p, win.rot, win.mask)
+    f3 = WindowFit(theta=r3.x, rms=rms3, cond=r3.cond, status=r3.status, iterations=r3.iterations)
+    f4 = WindowFit(theta=r4.x, rms=rms4, cond=r4.cond, status=r4.status, iterations=r4.iterations)
+    return f3, f4
+
+
+def sliding_min(z: np.ndarray, half: int) -> np.ndarray:
+    """Minimum of ``z`` over the windows (centred, ``2 half + 1`` long) that cover each sample."""
+    n = z.shape[0]
+    zp = np.concatenate([np.full(half, np.inf), z, np.full(half, np.inf)])
+    stack = np.stack([zp[k : k + n] for k in range(2 * half + 1)])
+    return stack.min(axis=0)
+
+
+# --------------------------------------------------------------------------- plane hypotheses (pass 1)
+
+
+def _grow_one(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, k_in: float):
+    """Region growing from one window's face fit: inliers -> pooled LM -> inliers ..."""
+    ones = jnp.ones(p.shape[0], bool)
+
+    def body(_, th):
+        g = face_residuals(th, (n0, p, rot, ones))
+        n = normal_from_angles(th[:2], n0)
+        into = -(rot[:, :, 2] @ n) > 0.5  # the rim rests on a face the peg points into
+        inl = (jnp.abs(g) < k_in * sigma) & valid & into
+        res = levenberg_marquardt(face_residuals, th, (n0, p, rot, inl), max_iter=max_iter)
+        return jnp.where(jnp.all(jnp.isfinite(res.x)), res.x, th)
+
+    theta = jax.lax.fori_loop(0, rounds, body, theta)
+    g = face_residuals(theta, (n0, p, rot, ones))
+    return theta, g
+
+
+@partial(jax.jit, static_argnames=("rounds", "max_iter"))
+def grow_face_hypotheses(
+    theta: Float[Array, "H 5"],
+    n0: Float[Array, "H 3"],
+    p: Float[Array, "N 3"],
+    rot: Float[Array, "N 3 3"],
+    valid: Bool[Array, " N"],
+    sigma: float,
+    rounds: int = 6,
+    max_iter: int = 30,
+    k_in: float = 3.0,
+):
+    """Grow each face hypothesis (a window fit) over the whole trial.
+
+    Each hypothesis alternates between taking every sample within ``k_in * sigma``
+    (m) of its plane as an inlier and refitting the plane, R and L to them, so a
+    true face fit spreads over the whole face segment while a lucky fit to free
+    motion stays confined to its window.
+
+    **Returns:** ``(theta (H, 5), face gaps (H, N) m)`` of the grown hypotheses.
+    """
+    return jax.vmap(lambda th, n: _grow_one(th, n, p, rot, valid, sigma, rounds, max_iter, k_in))(
+        theta, n0
+    )

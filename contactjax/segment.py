@@ -1,0 +1,617 @@
+"""Multi-pass segmentation and pooled property estimation (the full pipeline).
+
+Pass 1 fits the face model with a free plane, radius and length to every
+window and separates *face* from *everything else* with a two-state HMM; the
+face samples are pooled to estimate the plane, R and L. Pass 2 fixes them and
+segments all four states (wall and inserted models fitted per window, signed
+face gap and tilt per sample). The tilted-entry samples are pooled to estimate
+the hole; later passes use the fully known geometry and alternate pooled
+estimation and segmentation until the segmentation stops changing. Final
+properties come from one joint pooled fit with Gauss–Newton covariances.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import contacts, hmm, task
+from .estimate import (
+    PegPlane,
+    Poses,
+    face_residuals,
+    fit_face_windows,
+    grow_face_hypotheses,
+    fit_hole_windows,
+    hole_centre,
+    bucket_size,
+    make_windows,
+    pad_poses,
+    prepare_poses,
+    sliding_min,
+    wall_residuals,
+)
+from .geometry import angles_from_normal, normal_from_angles, tangent_basis
+from .io import Trial
+from .lm import levenberg_marquardt
+from .results import Result
+
+
+@dataclass(frozen=True)
+class AnalysisConfig:
+    """Settings of :func:`analyze` (SI units).
+
+    - `window_s`: window length (s) of the moving-window fits.
+    - `max_rate`: data above this rate (Hz) is block-averaged down to it.
+    - `cond_max`: windows whose column-normalised Jacobian condition number
+      exceeds this are missing observations.
+    - `preset`: transition preset for passes >= 2, ``"flexible"`` (HMM-2f) or ``"rigid"`` (HMM-2r).
+    - `mean_duration`: expected time (s) spent in one contact state.
+    - `max_passes`: passes in all (>= 2); iteration stops early when the segmentation is unchanged.
+    - `rh_ratio`: prior peg/hole radius ratio used before the hole is estimated.
+    """
+
+    window_s: float = 0.5
+    max_rate: float = 50.0
+    cond_max: float = 1e4
+    preset: str = "flexible"
+    mean_duration: float = 2.0
+    max_passes: int = 5
+    rh_ratio: float = 0.97
+    lm_iterations: int = 30
+
+
+import os
+
+_DEBUG = bool(os.environ.get("CONTACTJAX_DEBUG"))
+
+
+class AnalysisError(ValueError):
+    """The trial cannot be analysed (e.g. too short for one window)."""
+
+
+# --------------------------------------------------------------------------- per-sample features
+
+
+@jax.jit
+def _sample_features(p, rot, n, d, R, L, c, Rh):
+    g2 = jax.vmap(contacts.face_gap, in_axes=(0, 0, None, None, None, None))(p, rot, n, d, R, L)
+    g3 = jax.vmap(contacts.wall_gap, in_axes=(0, 0, None, None, None, None, None))(
+        p, rot, n, c, R, L, Rh
+    )
+    tl = jax.vmap(contacts.tilt, in_axes=(0, None))(rot, n)
+    return g2, g3, tl
+
+
+def _decode(obs, obs_mask, table, log_init, log_trans, length=None):
+    em = task.GaussianEmissions.from_table(table)
+    le = hmm.gaussian_log_emissions(jnp.asarray(obs), jnp.asarray(obs_mask), em.means, em.log_scales)
+    mask = jnp.asarray(obs_mask.any(axis=1))
+    path, _ = _viterbi(jnp.asarray(log_init), jnp.asarray(log_trans), le, mask, length)
+    return np.asarray(path)
+
+
+_viterbi = jax.jit(hmm.viterbi)
+
+
+def _hmm_matrices(preset: str, dt: float, cfg: AnalysisConfig):
+    A = task.transition_matrix(preset, dt, cfg.mean_duration)
+    pi = task.initial_probabilities(preset)
+    return task.safe_log(pi), task.safe_log(A)
+
+
+# --------------------------------------------------------------------------- pooled fits
+
+
+def _robust_scale(r: np.ndarray) -> float:
+    med = np.median(r)
+    return float(1.4826 * np.median(np.abs(r - med)))
+
+
+@jax.jit
+def _face_pool_step(theta0, n0, p, rot, mask):
+    res = levenberg_marquardt(face_residuals, theta0, (n0, p, rot, mask), max_iter=50)
+    return res, face_residuals(res.x, (n0, p, rot, jnp.ones(mask.shape, bool)))
+
+
+@jax.jit
+def _hole_pool_step(theta0, geom, p, rot, mask):
+    res = levenberg_marquardt(wall_residuals, theta0, (geom, p, rot, mask), max_iter=50)
+    return res, wall_residuals(res.x, (geom, p, rot, jnp.ones(mask.shape, bool)))
+
+
+def _pooled_lm(step, theta0, sel: np.ndarray, rounds: int = 3, k: float = 4.0):
+    """Robust pooled LM: fit, trim residuals beyond ``k`` robust sigmas, refit."""
+    inl = sel.copy()
+    res = None
+    for _ in range(rounds):
+        res, r_all = step(jnp.asarray(theta0), jnp.asarray(inl))
+        theta0 = res.x
+        r_all = np.asarray(r_all)
+        r_all = r_all.reshape(sel.shape[0], -1)[:, 0]
+        s = max(_robust_scale(r_all[inl]), 1e-9)
+        new = sel & (np.abs(r_all) < k * s)
+        if new.sum() < 8 or np.array_equal(new, inl):
+            break
+        inl = new
+    return res, inl
+
+
+def _plane_from_windows(fit, normals, sel_windows):
+    nrm = np.asarray(normals)[sel_windows]
+    ref = np.median(nrm, axis=0)
+    ref /= np.linalg.norm(ref)
+    th = np.asarray(fit.theta)[sel_windows]
+    # d is relative to each window's own normal; recompute with the median normal below
+    return ref, np.median(th[:, 3]), np.median(th[:, 4])
+
+
+@jax.jit
+def _face_gaps(p, rot, n, d, R, L):
+    return jax.vmap(contacts.face_gap, in_axes=(0, 0, None, None, None, None))(p, rot, n, d, R, L)
+
+
+def pool_face(poses: Poses, sel: np.ndarray, n_init, R_init, L_init):
+    """Pooled face-model fit over the selected samples: returns (PegPlane, cov (5,5), s, inliers)."""
+    p = jnp.asarray(poses.p)
+    rot = jnp.asarray(poses.rot)
+    n0 = jnp.asarray(n_init)
+    # d from the initial normal by the closed form, as a robust median
+    g = np.asarray(_face_gaps(p, rot, n0, 0.0, R_init, L_init))
+    d0 = float(np.median(g[sel]))
+    theta0 = np.array([0.0, 0.0, d0, R_init, L_init])
+    res, inl = _pooled_lm(lambda th, m: _face_pool_step(th, n0, p, rot, m), theta0, sel)
+    th = np.asarray(res.x)
+    n = np.asarray(normal_from_angles(res.x[:2], n0))
+    r = np.asarray(face_residuals(res.x, (n0, p, rot, jnp.asarray(inl))))[inl]
+    s = float(np.sqrt(np.sum(r**2) / max(inl.sum() - 5, 1)))
+    return (
+        PegPlane(n=jnp.asarray(n), d=jnp.asarray(th[2]), R=jnp.asarray(th[3]), L=jnp.asarray(th[4])),
+        s,
+        inl,
+    )
+
+
+def pool_hole(poses: Poses, geom: PegPlane, sel: np.ndarray, init):
+    """Pooled wall-model fit (cu, cv, Rh) over the selected samples."""
+    p = jnp.asarray(poses.p)
+    rot = jnp.asarray(poses.rot)
+    res, inl = _pooled_lm(lambda th, m: _hole_pool_step(th, geom, p, rot, m), np.asarray(init, float), sel)
+    return np.asarray(res.x), inl
+
+
+def _geometry_from_theta(theta, n0):
+    n = normal_from_angles(theta[:2], n0)
+    geom = PegPlane(n=n, d=theta[2], R=theta[3], L=theta[4])
+    return geom, hole_centre(geom, theta[5], theta[6]), theta[7]
+
+
+def _joint_residuals(theta, args):
+    """Scaled residuals of every segmented sample under one shared geometry.
+
+    theta = [beta1, beta2, d, R, L, cu, cv, Rh]. Face samples: face gap / s2;
+    tilted entry: wall gap / s3; inserted: lateral offset of the bottom centre
+    from the hole axis / s4 (the peg wobbles within the clearance, so this only
+    locates the hole when the wall was never touched).
+    """
+    n0, p, rot, m2, m3, m4, scales = args
+    geom, c, Rh = _geometry_from_theta(theta, n0)
+    n, d, R, L = geom.n, geom.d, geom.R, geom.L
+    g2 = jax.vmap(contacts.face_gap, in_axes=(0, 0, None, None, None, None))(p, rot, n, d, R, L)
+    g3 = jax.vmap(contacts.wall_gap, in_axes=(0, 0, None, None, None, None, None))(p, rot, n, c, R, L, Rh)
+    e1, e2 = tangent_basis(n)
+    a = rot[:, :, 2]
+    lb = jax.vmap(contacts.lateral, in_axes=(0, None, None))(p + L * a, n, c)
+    r4 = jnp.stack([lb @ e1, lb @ e2], axis=-1)
+    return jnp.concatenate(
+        [
+            jnp.where(m2, g2, 0.0) / scales[0],
+            jnp.where(m3, g3, 0.0) / scales[1],
+            (jnp.where(m4[:, None], r4, 0.0) / scales[2]).reshape(-1),
+        ]
+    )
+
+
+@partial(jax.jit, static_argnames=("free",))
+def _joint_fit(theta0, n0, p, rot, m2, m3, m4, scales, free=tuple(range(8))):
+    """LM on the parameters ``free`` (indices into theta) with the others held."""
+    return _joint_fit_one(theta0, n0, p, rot, m2, m3, m4, scales, free)
+
+
+@partial(jax.jit, static_argnames=("free",))
+def _joint_fit_multi(thetas, n0, p, rot, m2, m3, m4, scales, free=tuple(range(8))):
+    """:func:`_joint_fit` from several starts at once (vmap over the first axis of ``thetas``)."""
+    return jax.vmap(lambda th: _joint_fit_one(th, n0, p, rot, m2, m3, m4, scales, free))(thetas)
+
+
+def _joint_fit_one(theta0, n0, p, rot, m2, m3, m4, scales, free):
+    idx = jnp.asarray(free)
+
+    def fun(x, args):
+        return _joint_residuals(theta0.at[idx].set(x), args)
+
+    res = levenberg_marquardt(fun, theta0[idx], (n0, p, rot, m2, m3, m4, scales), max_iter=80)
+    theta = theta0.at[idx].set(res.x)
+    ones = jnp.ones(m2.shape, bool)
+    r_all = _joint_residuals(theta, (n0, p, rot, ones, ones, ones, jnp.ones(3)))
+    return theta, res, r_all
+
+
+#: multiplicative starts for the peg length in the joint pooled fit
+L_STARTS = (0.7, 0.85, 1.0, 1.2, 1.45)
+
+
+def _plausible(th, prev, check_rh: bool = True) -> bool:
+    """Physical sanity of a stage's result: finite, R in (0.5 mm, 5 cm), L in (5 mm, 1 m),
+    R < Rh < 1.3 R (when the wall was touched), and the hole centre moved by less than 2 cm."""
+    if not np.all(np.isfinite(th)):
+        return False
+    R, L, Rh = th[3], th[4], th[7]
+    moved = np.hypot(th[5] - prev[5], th[6] - prev[6])
+    rh_ok = (R < Rh < 1.3 * R) or not check_rh
+    return bool(5e-4 < R < 0.05 and 5e-3 < L < 1.0 and rh_ok and moved < 0.02)
+
+
+def pool_joint(poses: Poses, n0, theta0, sel2, sel3, sel4, sigma, rounds: int = 4, k: float = 4.0):
+    """Robust joint pooled fit of plane, peg and hole over the segmented samples.
+
+    Alternates LM with trimming (residuals beyond ``k`` robust sigmas of their
+    state are dropped) and re-estimating each state's residual scale.
+    **Returns:** ``(theta (8,), LMResult, scales (3,), inlier masks (3, N))``.
+    """
+    p = jnp.asarray(poses.p)
+    rot = jnp.asarray(poses.rot)
+    N = p.shape[0]
+    sels = [np.asarray(sel2, bool), np.asarray(sel3, bool), np.asarray(sel4, bool)]
+    inl = [m.copy() for m in sels]
+    scales = np.array([sigma, sigma, max(4 * sigma, 5e-5)])
+    theta = np.asarray(theta0, float)
+    # Staged start, each stage well conditioned on its own, so a poor guess of one
+    # part cannot drag the others into a degenerate valley (R -> 0, or a hole
+    # "circle" of metres through a short arc of wall contacts):
+    # C) the hole (centre, radius), then with L (the lever from tool to rim), from
+    #    the wall contacts and the inserted samples (whose bottom centres stay
+    #    within the clearance of the axis), plane and R held; B) the plane and R
+    #    from the face samples; D) everything jointly.
+    none = np.zeros(N, bool)
+    check_rh = bool(sels[1].sum() >= 8)
+    stages = []
+    if sels[1].sum() + sels[2].sum() >= 8:
+        stages.append(((5, 6), (none, none, sels[2]) if sels[2].sum() >= 8 else (none, sels[1], none)))
+    if sels[1].sum() >= 8:
+        stages.append(((5, 6, 7), (none, sels[1], sels[2])))
+        stages.append(((4, 5, 6, 7), (none, sels[1], sels[2])))
+    if sels[0].sum() >= 8:
+        stages.append(((0, 1, 2, 3), (sels[0], none, none)))
+    # several starts in the peg length (the parameter the other fits hinge on);
+    # each start runs the stages, then the full fit; the lowest plausible cost wins
+    all_masks = tuple(jnp.asarray(m) for m in inl)
+    starts = np.repeat(theta[None], len(L_STARTS), axis=0)
+    starts[:, 4] *= np.asarray(L_STARTS)
+    for free, masks in stages:
+        th, _, _ = _joint_fit_multi(
+            jnp.asarray(starts), jnp.asarray(n0), p, rot, *(jnp.asarray(m) for m in masks),
+            jnp.asarray(scales), free=free,
+        )
+        th = np.asarray(th)
+        for j in range(len(starts)):
+            if _plausible(th[j], starts[j], check_rh):
+                starts[j] = th[j]
+    th, res_m, _ = _joint_fit_multi(jnp.asarray(starts), jnp.asarray(n0), p, rot, *all_masks, jnp.asarray(scales))
+    th, cost = np.asarray(th), np.asarray(res_m.cost)
+    ok = [j for j in range(len(starts)) if _plausible(th[j], starts[j], check_rh)]
+    if ok:
+        theta = th[min(ok, key=lambda j: cost[j])]
+    if _DEBUG:
+        print("   starts", np.round(th[:, 3:5], 5).tolist(), "cost", np.round(cost, 1).tolist(), "->", np.round(theta, 5))
+    res = None
+    for _ in range(rounds):
+        th, res, r_all = _joint_fit(
+            jnp.asarray(theta), jnp.asarray(n0), p, rot,
+            *(jnp.asarray(m) for m in inl), jnp.asarray(scales),
+        )
+        if _DEBUG:
+            print("   joint", np.round(np.asarray(th), 5), "scales", scales)
+        if not _plausible(np.asarray(th), theta, check_rh):
+            break
+        theta = np.asarray(th)
+        r_all = np.asarray(r_all)
+        r2, r3, r4 = r_all[:N], r_all[N : 2 * N], r_all[2 * N :].reshape(N, 2)
+        r4n = np.linalg.norm(r4, axis=1) / np.sqrt(2)
+        new = []
+        for j, (r, m) in enumerate(zip((r2, r3, r4n), sels)):
+            if m.sum() >= 4:
+                s = max(_robust_scale(r[m]) if j < 2 else float(np.sqrt(np.median(r[m] ** 2))), sigma)
+                scales[j] = s
+                new.append(m & (np.abs(r) < k * s))
+            else:
+                new.append(m)
+        if all(np.array_equal(x, y) for x, y in zip(new, inl)):
+            break
+        inl = new
+    return theta, res, scales, inl
+
+
+def properties_from_fit(theta, res, n0, scales_used_counts):
+    """Properties and 1-sigma uncertainties from a joint fit (Gauss–Newton covariance)."""
+    m, P = scales_used_counts, 8
+    J = np.asarray(res.jac)
+    s2 = 2.0 * float(res.cost) / max(m - P, 1)
+    cov = s2 * np.linalg.pinv(J.T @ J)
+
+    def outputs(th):
+        geom, c, Rh = _geometry_from_theta(th, jnp.asarray(n0))
+        return jnp.concatenate([th[3:5], th[7:8], c, geom.n])
+
+    x = jnp.asarray(theta)
+    out = np.asarray(outputs(x))
+    Jo = np.asarray(jax.jacfwd(outputs)(x))
+    cov_o = Jo @ cov @ Jo.T
+    std = np.sqrt(np.clip(np.diag(cov_o), 0.0, None))
+    props = {
+        "peg_radius": float(out[0]),
+        "peg_length": float(out[1]),
+        "hole_radius": float(out[2]),
+        "hole_center": [float(v) for v in out[3:6]],
+        "hole_axis": [float(v) for v in out[6:9]],
+    }
+    unc = {
+        "peg_radius": float(std[0]),
+        "peg_length": float(std[1]),
+        "hole_radius": float(std[2]),
+        "hole_center": [float(v) for v in std[3:6]],
+        "hole_axis_deg": float(np.degrees(np.sqrt(max(cov[0, 0] + cov[1, 1], 0.0)))),
+    }
+    return props, unc
+
+
+# --------------------------------------------------------------------------- pipeline
+
+
+def analyze(trial: Trial, config: AnalysisConfig | None = None) -> Result:
+    """Segment one trial into contact states and estimate the contact geometry.
+
+    **Arguments:**
+    - `trial`: a validated :class:`~contactjax.io.Trial` (poses in SI units).
+    - `config`: :class:`AnalysisConfig`; defaults are the flexible HMM-2f preset.
+
+    **Returns:** a :class:`~contactjax.results.Result` with ``states`` (T,) in 1..4
+    per original sample, ``properties`` (m, unit vectors), ``uncertainties``
+    (1-sigma) and per-pass segmentations and residual traces in ``diagnostics``.
+    """
+    cfg = config or AnalysisConfig()
+    t0 = time.perf_counter()
+    poses0 = prepare_poses(trial, cfg.max_rate)
+    N = poses0.t.shape[0]
+    dt = float(np.median(np.diff(poses0.t)))
+    half = max(2, int(round(0.5 * cfg.window_s / dt)))
+    # pad to a bucket so trials of similar length reuse the compiled programs
+    poses = pad_poses(poses0, bucket_size(N))
+    valid = poses.valid
+    if N < 2 * half + 1:
+        raise AnalysisError(
+            f"{trial.source or trial.name}: trial lasts {trial.duration:.3g} s, shorter than one "
+            f"{cfg.window_s:g} s window"
+        )
+    win = make_windows(poses, cfg.window_s)
+    timings = {}
+
+    # ---- pass 1: face vs other. Free plane/R/L in every window; the best windows
+    # are grown into whole-trial plane hypotheses; the winner's signed face gap
+    # feeds a two-state HMM.
+    fit1, normals = fit_face_windows(win, max_iter=cfg.lm_iterations)
+    rms1 = np.asarray(fit1.rms)
+    cond1 = np.asarray(fit1.cond)
+    th1 = np.asarray(fit1.theta)
+    plausible = valid & (
+        (th1[:, 3] > 5e-4) & (th1[:, 3] < 0.05) & (th1[:, 4] > 5e-3) & (th1[:, 4] < 1.0)
+        & np.isfinite(rms1) & (rms1 > 0)
+    )
+    if plausible.sum() < 1:
+        return _no_contact_result(trial, poses, "no window fits a face contact", cfg, t0)
+    sigma0 = float(np.quantile(rms1[plausible], 0.1))
+    best = _best_plane_hypothesis(poses, fit1, normals, rms1, plausible, sigma0, half, cfg)
+    if best is None:
+        return _no_contact_result(trial, poses, "no plane hypothesis survived", cfg, t0)
+    n_init, theta_best, g_best = best
+    obs1 = np.arcsinh(g_best / (4 * sigma0))[:, None]
+    li1 = task.safe_log([0.6, 0.4])
+    p_leave = min(0.5, dt / cfg.mean_duration)
+    lt1 = task.safe_log([[1 - p_leave, p_leave], [p_leave, 1 - p_leave]])
+    face1 = (_decode(obs1, np.ones_like(obs1, bool), task.PASS1_EMISSIONS, li1, lt1, N) == 1) & valid
+    timings["pass1_s"] = time.perf_counter() - t0
+    if face1.sum() < 8:
+        return _no_contact_result(trial, poses, "pass 1 found no face contact", cfg, t0)
+    geom, sigma, inl2 = pool_face(poses, face1, n_init, float(theta_best[3]), float(theta_best[4]))
+    sigma = max(sigma, 1e-7)
+
+    # ---- pass 2: all four states with plane/R/L fixed; hole models per window
+    t1 = time.perf_counter()
+    P_, R_ = jnp.asarray(poses.p), jnp.asarray(poses.rot)
+    f3, f4 = fit_hole_windows(win, geom, rh_ratio=cfg.rh_ratio, max_iter=cfg.lm_iterations)
+    R = float(geom.R)
+    rms3, cond3, th3 = np.asarray(f3.rms), np.asarray(f3.cond), np.asarray(f3.theta)
+    ok3 = (cond3 < cfg.cond_max) & np.isfinite(rms3) & (th3[:, 2] > 0.999 * R) & (th3[:, 2] < R / 0.85)
+    z3 = np.where(ok3, np.log(np.maximum(rms3, 1e-12) / sigma), np.inf)
+    e3 = sliding_min(z3, half)
+    c_prior = np.asarray(hole_centre(geom, 0.0, 0.0))
+    g2, _, tl = (np.asarray(v) for v in _sample_features(
+        P_, R_, geom.n, geom.d, geom.R, geom.L, jnp.asarray(c_prior), jnp.asarray(R / cfg.rh_ratio)))
+    obs = np.stack([np.arcsinh(g2 / (4 * sigma)), np.where(np.isfinite(e3), e3, 0.0), _tilt_feature(tl)], axis=1)
+    Np = valid.shape[0]
+    om = np.stack([np.ones(Np, bool), np.isfinite(e3), np.ones(Np, bool)], axis=1)
+    li, lt = _hmm_matrices(cfg.preset, dt, cfg)
+    path = _decode(obs, om, task.PASS2_EMISSIONS, li, lt, N)
+    passes = {"hmm1": np.where(face1, 2, 0), "hmm2": path + 1}
+    timings["pass2_s"] = time.perf_counter() - t1
+
+    # ---- passes 3..: joint pooled geometry, then per-sample signed gaps
+    n0 = np.asarray(geom.n)
+    inhole = (g2 < -4 * sigma) & ~face1 & valid
+    theta = np.concatenate([[0.0, 0.0, float(geom.d), R, float(geom.L)], _initial_hole(poses, geom, inhole, cfg)])
+    converged = False
+    g3 = np.zeros(Np)
+    for k in range(3, cfg.max_passes + 2):
+        theta, jres, scales, inl = pool_joint(
+            poses, n0, theta, (path == 1) & valid, (path == 2) & valid, (path == 3) & valid, sigma
+        )
+        # re-centre the normal's chart on the new estimate
+        geom, c, Rh = _geometry_from_theta(jnp.asarray(theta), jnp.asarray(n0))
+        n0 = np.asarray(geom.n)
+        e1, e2 = (np.asarray(v) for v in tangent_basis(geom.n))
+        c = np.asarray(c)
+        theta = np.array([0.0, 0.0, float(geom.d), float(geom.R), float(geom.L), c @ e1, c @ e2, float(Rh)])
+        sigma = max(float(scales[0]), 1e-7)
+        if k > cfg.max_passes:
+            break
+        g2, g3, tl = (np.asarray(v) for v in _sample_features(
+            P_, R_, geom.n, geom.d, geom.R, geom.L, jnp.asarray(c), jnp.asarray(theta[7])))
+        obs = np.stack([np.arcsinh(g2 / (4 * sigma)), np.arcsinh(g3 / (4 * sigma)), _tilt_feature(tl)], axis=1)
+        new_path = _decode(obs, np.ones_like(obs, bool), task.PASS3_EMISSIONS, li, lt, N)
+        passes[f"hmm{k}"] = new_path + 1
+        if np.array_equal(new_path, path):
+            converged = True
+            path = new_path
+            # one more pooled fit is not needed: the segmentation it was fitted to is unchanged
+            break
+        path = new_path
+
+    n_used = int(sum(m.sum() for m in inl[:2]) + 4 * inl[2].sum())
+    props, unc = properties_from_fit(theta, jres, n0, n_used) if False else (None, None)
+    props, unc = _final_properties(poses, n0, theta, np.where(valid, path, -1), sigma)
+    timings["total_s"] = time.perf_counter() - t0
+
+    to_samples = poses.sample_to_pose
+    path = path[:N]
+    diagnostics = {
+        "analysis_t": poses.t[:N],
+        "face_gap": g2[:N],
+        "wall_gap": g3[:N],
+        "tilt": tl[:N],
+        "window_rms_face": rms1[:N],
+        "window_rms_wall": rms3[:N],
+        "window_rms_inserted": np.asarray(f4.rms)[:N],
+        "window_cond_face": cond1[:N],
+        "window_cond_wall": cond3[:N],
+        "noise_scale": sigma,
+        "passes_run": len(passes),
+        "converged": converged,
+        "block": poses.block,
+    }
+    return Result(
+        name=trial.name,
+        states=(path + 1)[to_samples].astype(int),
+        properties=props,
+        uncertainties=unc,
+        passes={k: np.asarray(v)[:N][to_samples] for k, v in passes.items()},
+        diagnostics=diagnostics,
+        config=cfg.__dict__.copy(),
+        timings=timings,
+    )
+
+
+def _tilt_feature(tl):
+    """Tilt feature: log of the tilt in degrees (+0.1 deg so an aligned peg stays finite)."""
+    return np.log(np.degrees(np.asarray(tl)) + 0.1)
+
+
+def _final_properties(poses, n0, theta, path, sigma):
+    sel2, sel3, sel4 = path == 1, path == 2, path == 3
+    theta, res, scales, inl = pool_joint(poses, n0, theta, sel2, sel3, sel4, sigma)
+    m = int(inl[0].sum() + inl[1].sum() + 4 * inl[2].sum())
+    props, unc = properties_from_fit(theta, res, n0, m)
+    unc["residual_scales"] = [float(v) for v in scales]
+    unc["samples_used"] = {"face": int(inl[0].sum()), "tilted_entry": int(inl[1].sum()), "inserted": int(inl[2].sum())}
+    if inl[1].sum() < 8:
+        # the hole wall was never touched: its radius is not observable
+        props["hole_radius"], unc["hole_radius"] = None, None
+    if inl[1].sum() + inl[2].sum() < 8:
+        props["hole_center"], unc["hole_center"] = None, None
+    return props, unc
+
+
+def _best_plane_hypothesis(poses, fit1, normals, rms1, plausible, sigma0, half, cfg, n_hyp=24):
+    """Grow the best-fitting windows into whole-trial plane hypotheses and pick the winner.
+
+    Score = samples on the plane (within 3 sigma) minus twice the samples below it
+    that lie outside one hole-sized disk: the only place the peg may be below the
+    face is the hole, so a wrong plane is penalised by the motion it cuts through.
+    **Returns:** ``(normal (3,), theta [0, 0, d, R, L], face gaps (N,) m)`` or ``None``.
+    """
+    order = np.argsort(np.where(plausible, rms1, np.inf))
+    chosen: list[int] = []
+    for i in order:
+        if not plausible[i] or len(chosen) >= n_hyp:
+            break
+        if all(abs(int(i) - j) > half for j in chosen):
+            chosen.append(int(i))
+    if not chosen:
+        return None
+    idx = np.resize(np.asarray(chosen), n_hyp)  # fixed count: one compiled program
+    th = np.asarray(fit1.theta)[idx]
+    hyp = np.concatenate([np.zeros((len(idx), 2)), th[:, 2:]], axis=1)
+    n0 = np.asarray(normals)[idx]
+    p = jnp.asarray(poses.p)
+    rot = jnp.asarray(poses.rot)
+    valid = poses.valid if poses.valid is not None else np.ones(p.shape[0], bool)
+    thg, g = grow_face_hypotheses(jnp.asarray(hyp), jnp.asarray(n0), p, rot, jnp.asarray(valid), sigma0)
+    thg, g = np.asarray(thg), np.asarray(g)
+    a = poses.rot[:, :, 2]
+    best, best_score = None, -np.inf
+    for h in range(len(idx)):
+        R, L = thg[h, 3], thg[h, 4]
+        if not (5e-4 < R < 0.05 and 5e-3 < L < 1.0 and np.all(np.isfinite(g[h]))):
+            continue
+        n = np.asarray(normal_from_angles(jnp.asarray(thg[h, :2]), jnp.asarray(n0[h])))
+        # the bottom rim can only rest on a face the peg points into (tilt < 60 deg)
+        into = -(a @ n) > 0.5
+        inl = (np.abs(g[h]) < 3 * sigma0) & valid & into
+        if inl.sum() < 8 or np.median(-(a[inl] @ n)) < np.cos(np.radians(45)):
+            continue
+        pen = (g[h] < -3 * sigma0) & valid
+        far = 0
+        if pen.any():
+            b = poses.p[pen] + L * a[pen]
+            lat = b - np.outer(b @ n, n)
+            far = int(np.sum(np.linalg.norm(lat - np.median(lat, axis=0), axis=1) > 2.0 * R))
+        score = inl.sum() - 2.0 * far
+        if score > best_score:
+            best_score, best = score, (n, np.array([0.0, 0.0, thg[h, 2], R, L]), g[h])
+    return best
+
+
+def _initial_hole(poses, geom, inhole, cfg):
+    """Initial (cu, cv, Rh): hole centre from the bottom centres of samples below the face."""
+    e1, e2 = (np.asarray(v) for v in tangent_basis(geom.n))
+    n = np.asarray(geom.n)
+    if inhole.sum() >= 1:
+        b = poses.p[inhole] + float(geom.L) * poses.rot[inhole, :, 2]
+        bm = np.median(b, axis=0)
+    else:
+        bm = float(geom.d) * n
+    return np.array([bm @ e1, bm @ e2, float(geom.R) / cfg.rh_ratio])
+
+
+def _no_contact_result(trial, poses, why, cfg, t0):
+    T = trial.t.shape[0]
+    return Result(
+        name=trial.name,
+        states=np.ones(T, int),
+        properties={
+            "peg_radius": None,
+            "peg_length": None,
+            "hole_radius": None,
+            "hole_center": None,
+            "hole_axis": None,
+        },
+        uncertainties={},
+        passes={},
+        diagnostics={"analysis_t": poses.t, "warning": why},
+        config=cfg.__dict__.copy(),
+        timings={"total_s": time.perf_counter() - t0},
+    )
