@@ -67,6 +67,10 @@ def cmd_analyze(args) -> int:
             print(f"error: {e}", file=sys.stderr)
             failures += 1
             continue
+        except Exception as e:  # noqa: BLE001 - one trial's failure must not stop the others
+            print(f"error: {path}: analysis failed: {type(e).__name__}: {e}", file=sys.stderr)
+            failures += 1
+            continue
         res.save(out / f"{path.stem}.json")
         msg = f"{path.name}: states {''.join(str(s) for s, *_ in _runs(res.states))}"
         if trial.state is not None:
@@ -99,7 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="simulate trials, analyse them, print accuracy against truth, write a figure")
     d.add_argument("--out", default="contactjax-demo", help="output folder (figure, results)")
-    d.add_argument("--n", type=int, default=6, help="number of simulated trials")
+    d.add_argument("--n", type=int, default=4, help="number of simulated trials")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--noise", default="medium", choices=["low", "medium", "high"])
     d.set_defaults(func=cmd_demo)

@@ -30,6 +30,8 @@ def frame_accuracy(true, est, exclude: int = 3) -> float:
 def segments(states) -> list[tuple[int, int, int]]:
     """Runs of equal labels as ``(state, start, stop)`` with ``stop`` exclusive."""
     s = np.asarray(states)
+    if s.shape[0] == 0:
+        return []
     cuts = np.flatnonzero(np.diff(s) != 0) + 1
     starts = np.concatenate([[0], cuts])
     stops = np.concatenate([cuts, [s.shape[0]]])

@@ -52,6 +52,8 @@ class AnalysisConfig:
       exceeds this are missing observations.
     - `preset`: transition preset for passes >= 2, ``"flexible"`` (HMM-2f) or ``"rigid"`` (HMM-2r).
     - `mean_duration`: expected time (s) spent in one contact state.
+    - `min_duration`: shortest time (s) a state can last in passes >= 2 (each state
+      becomes a chain of sub-states), so no segment is a one-sample detour.
     - `max_passes`: passes in all (>= 2); iteration stops early when the segmentation is unchanged.
     - `rh_ratio`: prior peg/hole radius ratio used before the hole is estimated.
     """
@@ -61,6 +63,7 @@ class AnalysisConfig:
     cond_max: float = 1e4
     preset: str = "flexible"
     mean_duration: float = 2.0
+    min_duration: float = 0.25
     max_passes: int = 5
     rh_ratio: float = 0.97
     lm_iterations: int = 30
@@ -69,6 +72,10 @@ class AnalysisConfig:
 import os
 
 _DEBUG = bool(os.environ.get("CONTACTJAX_DEBUG"))
+
+
+#: fewest samples in one window
+MIN_WINDOW_SAMPLES = 21
 
 
 class AnalysisError(ValueError):
@@ -88,21 +95,32 @@ def _sample_features(p, rot, n, d, R, L, c, Rh):
     return g2, g3, tl
 
 
-def _decode(obs, obs_mask, table, log_init, log_trans, length=None):
+def _decode(obs, obs_mask, table, log_init, log_trans, length=None, state_of=None):
+    """Viterbi path (0-based states) of Gaussian emissions ``table`` on ``obs``.
+
+    ``state_of`` maps sub-states of a duration-expanded chain to states (see
+    :func:`task.expand_min_duration`); the path is returned in states.
+    """
     em = task.GaussianEmissions.from_table(table)
     le = hmm.gaussian_log_emissions(jnp.asarray(obs), jnp.asarray(obs_mask), em.means, em.log_scales)
+    if state_of is not None:
+        le = le[:, jnp.asarray(state_of)]
     mask = jnp.asarray(obs_mask.any(axis=1))
     path, _ = _viterbi(jnp.asarray(log_init), jnp.asarray(log_trans), le, mask, length)
-    return np.asarray(path)
+    path = np.asarray(path)
+    return path if state_of is None else np.asarray(state_of)[path]
 
 
 _viterbi = jax.jit(hmm.viterbi)
 
 
 def _hmm_matrices(preset: str, dt: float, cfg: AnalysisConfig):
-    A = task.transition_matrix(preset, dt, cfg.mean_duration)
+    """Log initial/transition matrices of the 4-state task, expanded for the minimum duration."""
+    m = max(1, int(round(cfg.min_duration / dt)))
+    A = task.transition_matrix(preset, dt, max(cfg.mean_duration - cfg.min_duration, dt))
     pi = task.initial_probabilities(preset)
-    return task.safe_log(pi), task.safe_log(A)
+    pe, Ae, state_of = task.expand_min_duration(pi, A, m)
+    return task.safe_log(pe), task.safe_log(Ae), state_of
 
 
 # --------------------------------------------------------------------------- pooled fits
@@ -156,6 +174,20 @@ def _face_gaps(p, rot, n, d, R, L):
     return jax.vmap(contacts.face_gap, in_axes=(0, 0, None, None, None, None))(p, rot, n, d, R, L)
 
 
+@jax.jit
+def _face_profile_L(starts, n0, p, rot, mask):
+    """Face fits with the peg length held at each start's L: (thetas (S, 5), costs (S,))."""
+
+    def one(th0):
+        def fun(x, args):
+            return face_residuals(jnp.concatenate([x, th0[4:]]), args)
+
+        res = levenberg_marquardt(fun, th0[:4], (n0, p, rot, mask), max_iter=50)
+        return jnp.concatenate([res.x, th0[4:]]), res.cost
+
+    return jax.vmap(one)(starts)
+
+
 def pool_face(poses: Poses, sel: np.ndarray, n_init, R_init, L_init):
     """Pooled face-model fit over the selected samples: returns (PegPlane, cov (5,5), s, inliers)."""
     p = jnp.asarray(poses.p)
@@ -165,6 +197,15 @@ def pool_face(poses: Poses, sel: np.ndarray, n_init, R_init, L_init):
     g = np.asarray(_face_gaps(p, rot, n0, 0.0, R_init, L_init))
     d0 = float(np.median(g[sel]))
     theta0 = np.array([0.0, 0.0, d0, R_init, L_init])
+    # profile over the peg length first: with L held, plane and R are well conditioned,
+    # so the valley along which L, R and the tilt of the plane trade off cannot trap LM
+    Ls = np.concatenate([L_init * np.geomspace(0.4, 2.5, 12), np.geomspace(0.02, 0.6, 12)])
+    starts = np.repeat(theta0[None], len(Ls), axis=0)
+    starts[:, 4] = Ls
+    ths, costs = (np.asarray(v) for v in _face_profile_L(jnp.asarray(starts), n0, p, rot, jnp.asarray(sel)))
+    ok = np.isfinite(costs) & (ths[:, 3] > 0) & (ths[:, 3] < 0.05)
+    if ok.any():
+        theta0 = ths[np.flatnonzero(ok)[np.argmin(costs[ok])]]
     res, inl = _pooled_lm(lambda th, m: _face_pool_step(th, n0, p, rot, m), theta0, sel)
     th = np.asarray(res.x)
     n = np.asarray(normal_from_angles(res.x[:2], n0))
@@ -254,7 +295,9 @@ def _plausible(th, prev, check_rh: bool = True) -> bool:
     R, L, Rh = th[3], th[4], th[7]
     moved = np.hypot(th[5] - prev[5], th[6] - prev[6])
     rh_ok = (R < Rh < 1.3 * R) or not check_rh
-    return bool(5e-4 < R < 0.05 and 5e-3 < L < 1.0 and rh_ok and moved < 0.02)
+    # the face moved by < 2 cm and turned by < ~6 deg (beta are gnomonic tilt coordinates)
+    plane_ok = abs(th[2] - prev[2]) < 0.02 and np.hypot(th[0] - prev[0], th[1] - prev[1]) < 0.1
+    return bool(5e-4 < R < 0.05 and 5e-3 < L < 1.0 and rh_ok and moved < 0.02 and plane_ok)
 
 
 def pool_joint(poses: Poses, n0, theta0, sel2, sel3, sel4, sigma, rounds: int = 4, k: float = 4.0):
@@ -327,8 +370,13 @@ def pool_joint(poses: Poses, n0, theta0, sel2, sel3, sel4, sigma, rounds: int = 
         for j, (r, m) in enumerate(zip((r2, r3, r4n), sels)):
             if m.sum() >= 4:
                 s = max(_robust_scale(r[m]) if j < 2 else float(np.sqrt(np.median(r[m] ** 2))), sigma)
-                scales[j] = s
-                new.append(m & (np.abs(r) < k * s))
+                keep = m & (np.abs(r) < k * s)
+                # trimming may drop outliers, never most of a state's samples
+                if keep.sum() >= max(8, m.sum() // 2):
+                    scales[j] = s
+                    new.append(keep)
+                else:
+                    new.append(inl[j])
             else:
                 new.append(m)
         if all(np.array_equal(x, y) for x, y in zip(new, inl)):
@@ -389,7 +437,10 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None) -> Result:
     poses0 = prepare_poses(trial, cfg.max_rate)
     N = poses0.t.shape[0]
     dt = float(np.median(np.diff(poses0.t)))
-    half = max(2, int(round(0.5 * cfg.window_s / dt)))
+    # windows are given in seconds, but never fewer than MIN_WINDOW_SAMPLES samples
+    # (a five-parameter fit needs them: 0.5 s at 25 Hz is only 13)
+    window_s = max(cfg.window_s, MIN_WINDOW_SAMPLES * dt)
+    half = max(2, int(round(0.5 * window_s / dt)))
     # pad to a bucket so trials of similar length reuse the compiled programs
     poses = pad_poses(poses0, bucket_size(N))
     valid = poses.valid
@@ -398,7 +449,7 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None) -> Result:
             f"{trial.source or trial.name}: trial lasts {trial.duration:.3g} s, shorter than one "
             f"{cfg.window_s:g} s window"
         )
-    win = make_windows(poses, cfg.window_s)
+    win = make_windows(poses, window_s)
     timings = {}
 
     # ---- pass 1: face vs other. Free plane/R/L in every window; the best windows
@@ -429,6 +480,19 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None) -> Result:
         return _no_contact_result(trial, poses, "pass 1 found no face contact", cfg, t0)
     geom, sigma, inl2 = pool_face(poses, face1, n_init, float(theta_best[3]), float(theta_best[4]))
     sigma = max(sigma, 1e-7)
+    if not _plausible_peg(geom):
+        return _no_contact_result(trial, poses, "no physically plausible face contact", cfg, t0)
+    # let the face segment grow to its full extent: the pooled plane explains samples
+    # the single-window hypothesis missed; re-decode and re-pool until stable
+    for _ in range(3):
+        g_pool = np.asarray(_face_gaps(jnp.asarray(poses.p), jnp.asarray(poses.rot), geom.n, geom.d, geom.R, geom.L))
+        obs1 = np.arcsinh(g_pool / (4 * sigma0))[:, None]
+        face_new = (_decode(obs1, np.ones_like(obs1, bool), task.PASS1_EMISSIONS, li1, lt1, N) == 1) & valid
+        if face_new.sum() < 8 or np.array_equal(face_new, face1):
+            break
+        face1 = face_new
+        geom, sigma, inl2 = pool_face(poses, face1, np.asarray(geom.n), float(geom.R), float(geom.L))
+        sigma = max(sigma, 1e-7)
 
     # ---- pass 2: all four states with plane/R/L fixed; hole models per window
     t1 = time.perf_counter()
@@ -445,8 +509,8 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None) -> Result:
     obs = np.stack([np.arcsinh(g2 / (4 * sigma)), np.where(np.isfinite(e3), e3, 0.0), _tilt_feature(tl)], axis=1)
     Np = valid.shape[0]
     om = np.stack([np.ones(Np, bool), np.isfinite(e3), np.ones(Np, bool)], axis=1)
-    li, lt = _hmm_matrices(cfg.preset, dt, cfg)
-    path = _decode(obs, om, task.PASS2_EMISSIONS, li, lt, N)
+    li, lt, state_of = _hmm_matrices(cfg.preset, dt, cfg)
+    path = _decode(obs, om, task.PASS2_EMISSIONS, li, lt, N, state_of)
     passes = {"hmm1": np.where(face1, 2, 0), "hmm2": path + 1}
     timings["pass2_s"] = time.perf_counter() - t1
 
@@ -472,7 +536,7 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None) -> Result:
         g2, g3, tl = (np.asarray(v) for v in _sample_features(
             P_, R_, geom.n, geom.d, geom.R, geom.L, jnp.asarray(c), jnp.asarray(theta[7])))
         obs = np.stack([np.arcsinh(g2 / (4 * sigma)), np.arcsinh(g3 / (4 * sigma)), _tilt_feature(tl)], axis=1)
-        new_path = _decode(obs, np.ones_like(obs, bool), task.PASS3_EMISSIONS, li, lt, N)
+        new_path = _decode(obs, np.ones_like(obs, bool), task.PASS3_EMISSIONS, li, lt, N, state_of)
         passes[f"hmm{k}"] = new_path + 1
         if np.array_equal(new_path, path):
             converged = True
@@ -513,6 +577,11 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None) -> Result:
         config=cfg.__dict__.copy(),
         timings=timings,
     )
+
+
+def _plausible_peg(geom) -> bool:
+    R, L = float(geom.R), float(geom.L)
+    return bool(np.isfinite(R) and np.isfinite(L) and 5e-4 < R < 0.05 and 5e-3 < L < 1.0)
 
 
 def _tilt_feature(tl):
@@ -610,8 +679,8 @@ def _no_contact_result(trial, poses, why, cfg, t0):
             "hole_axis": None,
         },
         uncertainties={},
-        passes={},
-        diagnostics={"analysis_t": poses.t, "warning": why},
+        passes={"hmm1": np.zeros(T, int)},
+        diagnostics={"analysis_t": poses.t[: poses.n_valid], "warning": why},
         config=cfg.__dict__.copy(),
         timings={"total_s": time.perf_counter() - t0},
     )

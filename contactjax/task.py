@@ -116,3 +116,33 @@ PASS3_EMISSIONS = [
     [(-2.5, 1.3), (0.0, 0.45), (1.25, 0.5)],
     [(-3.5, 1.5), (-1.0, 1.2), (-0.36, 0.7)],
 ]
+
+
+def expand_min_duration(pi: np.ndarray, A: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Give every state a minimum duration of ``m`` steps by a chain of ``m`` sub-states.
+
+    Entering state ``k`` leads to its first sub-state; sub-states advance one per
+    step; only the last one may stay (``A[k, k]``) or leave (``A[k, l]``, into the
+    first sub-state of ``l``). A trial may start in the last sub-state (the state
+    was entered before recording began). Structural zeros stay exact zeros.
+
+    **Returns:** ``(pi_e (K m,), A_e (K m, K m), state_of (K m,))`` with ``state_of``
+    mapping each sub-state to its state.
+    """
+    K = A.shape[0]
+    if m <= 1:
+        return pi, A, np.arange(K)
+    Ke = K * m
+    Ae = np.zeros((Ke, Ke))
+    pe = np.zeros(Ke)
+    for k in range(K):
+        base = k * m
+        for j in range(m - 1):
+            Ae[base + j, base + j + 1] = 1.0
+        last = base + m - 1
+        Ae[last, last] = A[k, k]
+        for l in range(K):
+            if l != k:
+                Ae[last, l * m] = A[k, l]
+        pe[last] = pi[k]
+    return pe, Ae, np.repeat(np.arange(K), m)
