@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import argparse
 import glob
-import json
 import sys
 from pathlib import Path
 
-import numpy as np
 
 
 def _expand(inputs: list[str]) -> list[Path]:

@@ -12,8 +12,9 @@ properties come from one joint pooled fit with Gauss–Newton covariances.
 
 from __future__ import annotations
 
+import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import partial
 
 import jax
@@ -36,7 +37,7 @@ from .estimate import (
     sliding_min,
     wall_residuals,
 )
-from .geometry import angles_from_normal, normal_from_angles, tangent_basis
+from .geometry import normal_from_angles, safe_sqrt, tangent_basis
 from .io import Trial
 from .lm import levenberg_marquardt
 from .results import Result
@@ -68,8 +69,6 @@ class AnalysisConfig:
     rh_ratio: float = 0.97
     lm_iterations: int = 30
 
-
-import os
 
 _DEBUG = bool(os.environ.get("CONTACTJAX_DEBUG"))
 
@@ -466,22 +465,25 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None) -> Result:
     if plausible.sum() < 1:
         return _no_contact_result(trial, poses, "no window fits a face contact", cfg, t0)
     sigma0 = float(np.quantile(rms1[plausible], 0.1))
-    best = _best_plane_hypothesis(poses, fit1, normals, rms1, plausible, sigma0, half, cfg)
-    if best is None:
-        return _no_contact_result(trial, poses, "no plane hypothesis survived", cfg, t0)
-    n_init, theta_best, g_best = best
-    obs1 = np.arcsinh(g_best / (4 * sigma0))[:, None]
+    ranked = _best_plane_hypothesis(poses, fit1, normals, rms1, plausible, sigma0, half, cfg, window_s=window_s)
     li1 = task.safe_log([0.6, 0.4])
     p_leave = min(0.5, dt / cfg.mean_duration)
     lt1 = task.safe_log([[1 - p_leave, p_leave], [p_leave, 1 - p_leave]])
-    face1 = (_decode(obs1, np.ones_like(obs1, bool), task.PASS1_EMISSIONS, li1, lt1, N) == 1) & valid
+    geom = None
+    # best-scoring plane first; fall back to the next ones if its pooled fit is not physical
+    for n_init, theta_best, g_best in ranked[:6]:
+        obs1 = np.arcsinh(g_best / (4 * sigma0))[:, None]
+        face1 = (_decode(obs1, np.ones_like(obs1, bool), task.PASS1_EMISSIONS, li1, lt1, N) == 1) & valid
+        if face1.sum() < 8:
+            continue
+        cand, sigma, inl2 = pool_face(poses, face1, n_init, float(theta_best[3]), float(theta_best[4]))
+        if _plausible_peg(cand):
+            geom = cand
+            break
     timings["pass1_s"] = time.perf_counter() - t0
-    if face1.sum() < 8:
-        return _no_contact_result(trial, poses, "pass 1 found no face contact", cfg, t0)
-    geom, sigma, inl2 = pool_face(poses, face1, n_init, float(theta_best[3]), float(theta_best[4]))
-    sigma = max(sigma, 1e-7)
-    if not _plausible_peg(geom):
+    if geom is None:
         return _no_contact_result(trial, poses, "no physically plausible face contact", cfg, t0)
+    sigma = max(sigma, 1e-7)
     # let the face segment grow to its full extent: the pooled plane explains samples
     # the single-window hypothesis missed; re-decode and re-pool until stable
     for _ in range(3):
@@ -490,9 +492,10 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None) -> Result:
         face_new = (_decode(obs1, np.ones_like(obs1, bool), task.PASS1_EMISSIONS, li1, lt1, N) == 1) & valid
         if face_new.sum() < 8 or np.array_equal(face_new, face1):
             break
-        face1 = face_new
-        geom, sigma, inl2 = pool_face(poses, face1, np.asarray(geom.n), float(geom.R), float(geom.L))
-        sigma = max(sigma, 1e-7)
+        cand, s_new, _ = pool_face(poses, face_new, np.asarray(geom.n), float(geom.R), float(geom.L))
+        if not _plausible_peg(cand):
+            break
+        face1, geom, sigma = face_new, cand, max(s_new, 1e-7)
 
     # ---- pass 2: all four states with plane/R/L fixed; hole models per window
     t1 = time.perf_counter()
@@ -604,7 +607,29 @@ def _final_properties(poses, n0, theta, path, sigma):
     return props, unc
 
 
-def _best_plane_hypothesis(poses, fit1, normals, rms1, plausible, sigma0, half, cfg, n_hyp=24):
+#: peg lengths (m) tried with every candidate window normal in pass 1
+HYP_LENGTHS = (0.04, 0.07, 0.11, 0.17, 0.27)
+
+
+@jax.jit
+def _window_dR(n, L, p, rot, mask):
+    """Exact (d, R) of the face gap for fixed normals ``n`` (H, 3) and lengths ``L`` (H,)
+    on windows (H, M, ...). **Returns:** theta (H, 5) = [0, 0, d, R, L]."""
+
+    def one(n, L, p, rot, mask):
+        a = rot[:, :, 2]
+        na = a @ n
+        X = jnp.stack([-safe_sqrt(1.0 - na * na), -jnp.ones_like(na)], axis=-1)
+        y = -(p @ n) - L * na
+        w = mask.astype(X.dtype)
+        A = (X * w[:, None]).T @ X + 1e-18 * jnp.eye(2)
+        R, d = jnp.linalg.solve(A, (X * w[:, None]).T @ y)
+        return jnp.stack([0.0, 0.0, d, R, L])
+
+    return jax.vmap(one)(n, L, p, rot, mask)
+
+
+def _best_plane_hypothesis(poses, fit1, normals, rms1, plausible, sigma0, half, cfg, n_hyp=24, window_s=0.5):
     """Grow the best-fitting windows into whole-trial plane hypotheses and pick the winner.
 
     Score = samples on the plane (within 3 sigma) minus twice the samples below it
@@ -612,26 +637,32 @@ def _best_plane_hypothesis(poses, fit1, normals, rms1, plausible, sigma0, half, 
     face is the hole, so a wrong plane is penalised by the motion it cuts through.
     **Returns:** ``(normal (3,), theta [0, 0, d, R, L], face gaps (N,) m)`` or ``None``.
     """
-    order = np.argsort(np.where(plausible, rms1, np.inf))
+    # candidates: the best-fitting windows (any R, L: short windows rarely pin them),
+    # each combined with a few peg lengths; for a fixed normal and L the face gap is
+    # linear in (d, R), solved exactly over the window
+    finite = np.isfinite(rms1) & (poses.valid if poses.valid is not None else True)
+    order = np.argsort(np.where(finite, rms1, np.inf))
     chosen: list[int] = []
     for i in order:
-        if not plausible[i] or len(chosen) >= n_hyp:
+        if not finite[i] or len(chosen) >= n_hyp:
             break
-        if all(abs(int(i) - j) > half for j in chosen):
+        if all(abs(int(i) - j) > half // 2 for j in chosen):
             chosen.append(int(i))
     if not chosen:
         return None
-    idx = np.resize(np.asarray(chosen), n_hyp)  # fixed count: one compiled program
-    th = np.asarray(fit1.theta)[idx]
-    hyp = np.concatenate([np.zeros((len(idx), 2)), th[:, 2:]], axis=1)
-    n0 = np.asarray(normals)[idx]
+    idx_w = np.resize(np.asarray(chosen), n_hyp)  # fixed count: one compiled program
+    n0 = np.repeat(np.asarray(normals)[idx_w], len(HYP_LENGTHS), axis=0)
+    idx = np.repeat(idx_w, len(HYP_LENGTHS))
+    Ls = np.tile(np.asarray(HYP_LENGTHS), len(idx_w))
+    win = make_windows(poses, window_s)
+    hyp = np.asarray(_window_dR(jnp.asarray(n0), jnp.asarray(Ls), win.p[idx], win.rot[idx], win.mask[idx]))
     p = jnp.asarray(poses.p)
     rot = jnp.asarray(poses.rot)
     valid = poses.valid if poses.valid is not None else np.ones(p.shape[0], bool)
     thg, g = grow_face_hypotheses(jnp.asarray(hyp), jnp.asarray(n0), p, rot, jnp.asarray(valid), sigma0)
     thg, g = np.asarray(thg), np.asarray(g)
     a = poses.rot[:, :, 2]
-    best, best_score = None, -np.inf
+    ranked = []
     for h in range(len(idx)):
         R, L = thg[h, 3], thg[h, 4]
         if not (5e-4 < R < 0.05 and 5e-3 < L < 1.0 and np.all(np.isfinite(g[h]))):
@@ -644,14 +675,25 @@ def _best_plane_hypothesis(poses, fit1, normals, rms1, plausible, sigma0, half, 
             continue
         pen = (g[h] < -3 * sigma0) & valid
         far = 0
-        if pen.any():
+        n_on = int(inl.sum())
+        if pen.sum() >= 3:
             b = poses.p[pen] + L * a[pen]
             lat = b - np.outer(b @ n, n)
-            far = int(np.sum(np.linalg.norm(lat - np.median(lat, axis=0), axis=1) > 2.0 * R))
-        score = inl.sum() - 2.0 * far
-        if score > best_score:
-            best_score, best = score, (n, np.array([0.0, 0.0, thg[h, 2], R, L]), g[h])
-    return best
+            centre = np.median(lat, axis=0)
+            far = int(np.sum(np.linalg.norm(lat - centre, axis=1) > 2.0 * R))
+            # a face contact cannot rest on the hole: inliers whose lowest rim point is
+            # over the hole region (a tilted entry seen through a wrong plane) do not count
+            w = n - (a[inl] @ n)[:, None] * a[inl]
+            w /= np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-12)
+            q = poses.p[inl] + L * a[inl] - R * w
+            ql = q - np.outer(q @ n, n)
+            n_on = int(np.sum(np.linalg.norm(ql - centre, axis=1) > 0.9 * R))
+        score = n_on - 2.0 * far
+        if _DEBUG:
+            print(f"   hyp {idx[h]}: n {np.round(n, 3)} R {R * 1e3:.2f} L {L * 1e3:.1f} on {n_on}/{int(inl.sum())} far {far} score {score}")
+        ranked.append((score, h, (n, np.array([0.0, 0.0, thg[h, 2], R, L]), g[h])))
+    ranked.sort(key=lambda x: -x[0])
+    return [r[2] for r in ranked]
 
 
 def _initial_hole(poses, geom, inhole, cfg):

@@ -242,7 +242,7 @@ def inserted_window(rng, n, c, L, offset, m=25, noise=0.0, tilt_deg=(0.0, 3.0)):
     n = np.asarray(n, float) / np.linalg.norm(n)
     u, v = perp_basis(n)
     ps, rots = [], []
-    for k in range(m):
+    for _k in range(m):
         rot = tilted_rotation(
             n, np.deg2rad(rng.uniform(*tilt_deg)), rng.uniform(0, 2 * np.pi), rng.uniform(0, 2 * np.pi)
         )

@@ -211,7 +211,7 @@ def test_wall_gap_vs_sampled_highest_point(case):
 
 def test_wall_gap_at_vs_numpy():
     rng = np.random.default_rng(4)
-    for p, rot, n, c, d, R, L in CASES[:15]:
+    for p, rot, n, c, _d, R, L in CASES[:15]:
         alpha = rng.uniform(-np.pi, np.pi)
         Rh = 1.01 * R
         x = p + rot @ np.array([R * np.cos(alpha), R * np.sin(alpha), L])
@@ -243,7 +243,7 @@ def test_wall_gap_at_max_over_alpha_equals_farthest_rim_point():
 
 def test_lateral_radial_inserted_depth_vs_numpy():
     rng = np.random.default_rng(5)
-    for p, rot, n, c, d, R, L in CASES[:20]:
+    for p, rot, n, c, d, _R, L in CASES[:20]:
         x = rng.uniform(-0.5, 0.5, size=3)
         P = np.eye(3) - np.outer(n, n)
         lat = P @ (x - c)
@@ -342,16 +342,18 @@ def test_normal_from_angles_round_trip_and_meaning():
             m /= np.linalg.norm(m)
         b2 = G.angles_from_normal(jnp.asarray(m), jnp.asarray(n0))
         np.testing.assert_allclose(np.asarray(G.normal_from_angles(b2, jnp.asarray(n0))), m, atol=1e-13)
-        # beta = 0 is n0; a single angle tilts toward e1 by exactly that angle
+        # beta = 0 is n0; a single coordinate t tilts toward e1 by exactly atan(t)
+        # (gnomonic chart: n = normalize(n0 + beta1 e1 + beta2 e2))
         np.testing.assert_allclose(
             np.asarray(G.normal_from_angles(jnp.zeros(2), jnp.asarray(n0))), n0, atol=1e-15
         )
         e1, e2 = (np.asarray(x) for x in G.tangent_basis(jnp.asarray(n0)))
         t = rng.uniform(-1.0, 1.0)
+        ang = np.arctan(t)
         n1 = np.asarray(G.normal_from_angles(jnp.array([t, 0.0]), jnp.asarray(n0)))
-        np.testing.assert_allclose(n1, np.cos(t) * n0 + np.sin(t) * e1, atol=1e-14)
+        np.testing.assert_allclose(n1, np.cos(ang) * n0 + np.sin(ang) * e1, atol=1e-14)
         n2 = np.asarray(G.normal_from_angles(jnp.array([0.0, t]), jnp.asarray(n0)))
-        np.testing.assert_allclose(n2, np.cos(t) * n0 + np.sin(t) * e2, atol=1e-14)
+        np.testing.assert_allclose(n2, np.cos(ang) * n0 + np.sin(ang) * e2, atol=1e-14)
 
 
 def test_safe_sqrt_and_safe_norm():
@@ -392,7 +394,7 @@ def test_face_gap_jacfwd_vs_central_differences():
     f = jax.jit(_face_gap_theta)
     jf = jax.jit(jax.jacfwd(_face_gap_theta))
     h = 1e-6
-    for p, rot, n, c, d, R, L in CASES[:12]:
+    for p, rot, n, _c, d, R, L in CASES[:12]:
         n0 = n + 0.05 * H.random_unit(rng)
         n0 /= np.linalg.norm(n0)
         beta = np.asarray(G.angles_from_normal(jnp.asarray(n), jnp.asarray(n0)))
