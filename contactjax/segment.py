@@ -57,6 +57,7 @@ class AnalysisConfig:
       becomes a chain of sub-states), so no segment is a one-sample detour.
     - `max_passes`: passes in all (>= 2); iteration stops early when the segmentation is unchanged.
     - `rh_ratio`: prior peg/hole radius ratio used before the hole is estimated.
+    - `pool_margin_s`: samples this close (s) to a segment's ends are left out of the pooled fits.
     """
 
     window_s: float = 0.5
@@ -65,6 +66,7 @@ class AnalysisConfig:
     preset: str = "flexible"
     mean_duration: float = 2.0
     min_duration: float = 0.25
+    pool_margin_s: float = 0.1
     max_passes: int = 5
     rh_ratio: float = 0.97
     lm_iterations: int = 30
@@ -523,9 +525,10 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None) -> Result:
     theta = np.concatenate([[0.0, 0.0, float(geom.d), R, float(geom.L)], _initial_hole(poses, geom, inhole, cfg)])
     converged = False
     g3 = np.zeros(Np)
+    erode = int(round(cfg.pool_margin_s / dt))
     for k in range(3, cfg.max_passes + 2):
         theta, jres, scales, inl = pool_joint(
-            poses, n0, theta, (path == 1) & valid, (path == 2) & valid, (path == 3) & valid, sigma
+            poses, n0, theta, *(_erode((path == k) & valid, erode) for k in (1, 2, 3)), sigma
         )
         # re-centre the normal's chart on the new estimate
         geom, c, Rh = _geometry_from_theta(jnp.asarray(theta), jnp.asarray(n0))
@@ -550,7 +553,7 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None) -> Result:
 
     n_used = int(sum(m.sum() for m in inl[:2]) + 4 * inl[2].sum())
     props, unc = properties_from_fit(theta, jres, n0, n_used) if False else (None, None)
-    props, unc = _final_properties(poses, n0, theta, np.where(valid, path, -1), sigma)
+    props, unc = _final_properties(poses, n0, theta, np.where(valid, path, -1), sigma, erode)
     timings["total_s"] = time.perf_counter() - t0
 
     to_samples = poses.sample_to_pose
@@ -592,8 +595,24 @@ def _tilt_feature(tl):
     return np.log(np.degrees(np.asarray(tl)) + 0.1)
 
 
-def _final_properties(poses, n0, theta, path, sigma):
-    sel2, sel3, sel4 = path == 1, path == 2, path == 3
+def _erode(mask: np.ndarray, k: int) -> np.ndarray:
+    """Drop ``k`` samples at both ends of every run of ``mask`` (labels are least sure
+    next to transitions); runs shorter than ``2 k + 8`` are kept whole."""
+    if k <= 0 or not mask.any():
+        return mask
+    out = mask.copy()
+    m = np.concatenate([[False], mask, [False]]).astype(int)
+    starts = np.flatnonzero(np.diff(m) == 1)
+    stops = np.flatnonzero(np.diff(m) == -1)
+    for a, b in zip(starts, stops):
+        if b - a >= 2 * k + 8:
+            out[a : a + k] = False
+            out[b - k : b] = False
+    return out
+
+
+def _final_properties(poses, n0, theta, path, sigma, erode=0):
+    sel2, sel3, sel4 = (_erode(path == k, erode) for k in (1, 2, 3))
     theta, res, scales, inl = pool_joint(poses, n0, theta, sel2, sel3, sel4, sigma)
     m = int(inl[0].sum() + inl[1].sum() + 4 * inl[2].sum())
     props, unc = properties_from_fit(theta, res, n0, m)
