@@ -35,7 +35,6 @@ from .estimate import (
     pad_poses,
     prepare_poses,
     sliding_min,
-    wall_residuals,
 )
 from .geometry import normal_from_angles, safe_sqrt, tangent_basis
 from .io import Trial
@@ -138,12 +137,6 @@ def _face_pool_step(theta0, n0, p, rot, mask):
     return res, face_residuals(res.x, (n0, p, rot, jnp.ones(mask.shape, bool)))
 
 
-@jax.jit
-def _hole_pool_step(theta0, geom, p, rot, mask):
-    res = levenberg_marquardt(wall_residuals, theta0, (geom, p, rot, mask), max_iter=50)
-    return res, wall_residuals(res.x, (geom, p, rot, jnp.ones(mask.shape, bool)))
-
-
 def _pooled_lm(step, theta0, sel: np.ndarray, rounds: int = 3, k: float = 4.0):
     """Robust pooled LM: fit, trim residuals beyond ``k`` robust sigmas, refit."""
     inl = sel.copy()
@@ -159,15 +152,6 @@ def _pooled_lm(step, theta0, sel: np.ndarray, rounds: int = 3, k: float = 4.0):
             break
         inl = new
     return res, inl
-
-
-def _plane_from_windows(fit, normals, sel_windows):
-    nrm = np.asarray(normals)[sel_windows]
-    ref = np.median(nrm, axis=0)
-    ref /= np.linalg.norm(ref)
-    th = np.asarray(fit.theta)[sel_windows]
-    # d is relative to each window's own normal; recompute with the median normal below
-    return ref, np.median(th[:, 3]), np.median(th[:, 4])
 
 
 @jax.jit
@@ -217,14 +201,6 @@ def pool_face(poses: Poses, sel: np.ndarray, n_init, R_init, L_init):
         s,
         inl,
     )
-
-
-def pool_hole(poses: Poses, geom: PegPlane, sel: np.ndarray, init):
-    """Pooled wall-model fit (cu, cv, Rh) over the selected samples."""
-    p = jnp.asarray(poses.p)
-    rot = jnp.asarray(poses.rot)
-    res, inl = _pooled_lm(lambda th, m: _hole_pool_step(th, geom, p, rot, m), np.asarray(init, float), sel)
-    return np.asarray(res.x), inl
 
 
 def _geometry_from_theta(theta, n0):
@@ -467,7 +443,7 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None) -> Result:
     if plausible.sum() < 1:
         return _no_contact_result(trial, poses, "no window fits a face contact", cfg, t0)
     sigma0 = float(np.quantile(rms1[plausible], 0.1))
-    ranked = _best_plane_hypothesis(poses, fit1, normals, rms1, plausible, sigma0, half, cfg, window_s=window_s)
+    ranked = _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half)
     li1 = task.safe_log([0.6, 0.4])
     p_leave = min(0.5, dt / cfg.mean_duration)
     lt1 = task.safe_log([[1 - p_leave, p_leave], [p_leave, 1 - p_leave]])
@@ -478,7 +454,7 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None) -> Result:
         face1 = (_decode(obs1, np.ones_like(obs1, bool), task.PASS1_EMISSIONS, li1, lt1, N) == 1) & valid
         if face1.sum() < 8:
             continue
-        cand, sigma, inl2 = pool_face(poses, face1, n_init, float(theta_best[3]), float(theta_best[4]))
+        cand, sigma, _ = pool_face(poses, face1, n_init, float(theta_best[3]), float(theta_best[4]))
         if _plausible_peg(cand):
             geom = cand
             break
@@ -527,7 +503,7 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None) -> Result:
     g3 = np.zeros(Np)
     erode = int(round(cfg.pool_margin_s / dt))
     for k in range(3, cfg.max_passes + 2):
-        theta, jres, scales, inl = pool_joint(
+        theta, _, scales, _ = pool_joint(
             poses, n0, theta, *(_erode((path == k) & valid, erode) for k in (1, 2, 3)), sigma
         )
         # re-centre the normal's chart on the new estimate
@@ -551,8 +527,6 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None) -> Result:
             break
         path = new_path
 
-    n_used = int(sum(m.sum() for m in inl[:2]) + 4 * inl[2].sum())
-    props, unc = properties_from_fit(theta, jres, n0, n_used) if False else (None, None)
     props, unc = _final_properties(poses, n0, theta, np.where(valid, path, -1), sigma, erode)
     timings["total_s"] = time.perf_counter() - t0
 
@@ -648,13 +622,14 @@ def _window_dR(n, L, p, rot, mask):
     return jax.vmap(one)(n, L, p, rot, mask)
 
 
-def _best_plane_hypothesis(poses, fit1, normals, rms1, plausible, sigma0, half, cfg, n_hyp=24, window_s=0.5):
-    """Grow the best-fitting windows into whole-trial plane hypotheses and pick the winner.
+def _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, n_hyp=24):
+    """Grow the best-fitting windows into whole-trial plane hypotheses and rank them.
 
     Score = samples on the plane (within 3 sigma) minus twice the samples below it
     that lie outside one hole-sized disk: the only place the peg may be below the
     face is the hole, so a wrong plane is penalised by the motion it cuts through.
-    **Returns:** ``(normal (3,), theta [0, 0, d, R, L], face gaps (N,) m)`` or ``None``.
+    **Returns:** list of ``(normal (3,), theta [0, 0, d, R, L], face gaps (N,) m)``, best
+    first (empty when no hypothesis is physically plausible).
     """
     # candidates: the best-fitting windows (any R, L: short windows rarely pin them),
     # each combined with a few peg lengths; for a fixed normal and L the face gap is
@@ -668,12 +643,11 @@ def _best_plane_hypothesis(poses, fit1, normals, rms1, plausible, sigma0, half, 
         if all(abs(int(i) - j) > half // 2 for j in chosen):
             chosen.append(int(i))
     if not chosen:
-        return None
+        return []
     idx_w = np.resize(np.asarray(chosen), n_hyp)  # fixed count: one compiled program
     n0 = np.repeat(np.asarray(normals)[idx_w], len(HYP_LENGTHS), axis=0)
     idx = np.repeat(idx_w, len(HYP_LENGTHS))
     Ls = np.tile(np.asarray(HYP_LENGTHS), len(idx_w))
-    win = make_windows(poses, window_s)
     hyp = np.asarray(_window_dR(jnp.asarray(n0), jnp.asarray(Ls), win.p[idx], win.rot[idx], win.mask[idx]))
     p = jnp.asarray(poses.p)
     rot = jnp.asarray(poses.rot)
