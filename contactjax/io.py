@@ -11,9 +11,11 @@ key             shape      meaning
 ``position``    (T, 3)     metres: tool-frame origin expressed in the world frame
 ``quaternion``  (T, 4)     scalar-first ``(w, x, y, z)`` unit quaternion giving the
                            tool orientation (rotates tool-frame vectors into world)
-``joints``      (T, J)     optional *instead of* the pose: joint angles in radians.
-                           Forward kinematics is not implemented in this version, so
-                           a file with joints but no pose is refused.
+``joints``      (T, J)     optional *instead of* the pose: joint variables (rad for
+                           revolute joints), turned into the pose by a robot's forward
+                           kinematics (``load_trial(path, robot=...)``, see
+                           :mod:`contactjax.kinematics`); ignored when the pose is
+                           present
 ``state``       (T,)       optional integer contact-state labels in ``1..4``
 ==============  =========  ==========================================================
 
@@ -31,13 +33,25 @@ Validation (:func:`make_trial`, also applied by :func:`load_trial`) refuses, wit
 * NaN/inf values (the first bad row is named);
 * ``t`` not strictly increasing (first offending index named; equal neighbouring
   stamps are reported as duplicates);
-* irregular sampling: a step larger than 5x the median step (the gap is named;
-  no resampling is done here -- split or resample the trial first);
+* irregular sampling: a step larger than 5x the median step (the gap is named).
+  Such trials are *refused, never resampled*: interpolating poses across a gap
+  would invent contact data. Jitter within the tolerance is accepted as is
+  (windows count samples and block averaging averages the stamps too);
+* a median sampling rate outside 5 Hz .. 100 kHz: time stamps that are not in
+  seconds (milliseconds, microseconds or sample indices) are refused;
 * a quaternion row whose norm is further than ``1e-3`` from 1, including zero
   quaternions (rows within tolerance are normalised silently; the sign of a
   quaternion is never changed);
-* positions whose median absolute value exceeds 50 m (they look like millimetres);
+* positions whose median absolute value exceeds 50 m, or that span more than
+  10 m along any axis (they look like millimetres);
 * ``state`` values that are not integers in ``1..4``.
+
+:func:`load_trial` also refuses empty, truncated or corrupt files, files that
+are not ``.npz`` archives (plain ``.npy``, pickles, other zips, text), pickled
+object arrays (files are read with ``allow_pickle=False``) and members whose
+header promises more data than the archive holds (checked before any array is
+allocated). Every failure is a :class:`TrialError`; no other exception type
+escapes :func:`load_trial` or :func:`make_trial` for bad data.
 
 Files are written atomically: data go to a temporary file in the destination
 directory, which is flushed, fsync'ed and then moved over the destination with
@@ -61,7 +75,9 @@ __all__ = [
     "ResultError",
     "Trial",
     "make_trial",
+    "check_trial",
     "load_trial",
+    "joints_to_pose",
     "save_trial",
     "write_json_atomic",
     "read_json",
@@ -69,6 +85,9 @@ __all__ = [
     "QUAT_NORM_TOL",
     "MAX_GAP_RATIO",
     "MAX_MEDIAN_ABS_POSITION_M",
+    "MAX_POSITION_SPAN_M",
+    "MIN_RATE_HZ",
+    "MAX_RATE_HZ",
     "N_STATES",
 ]
 
@@ -79,6 +98,11 @@ _QUAT_TOL_TXT = "1e-3"
 MAX_GAP_RATIO = 5.0
 #: Largest accepted median ``|position|`` in metres (larger looks like millimetres).
 MAX_MEDIAN_ABS_POSITION_M = 50.0
+#: Largest accepted range (max - min) of any position coordinate, in metres.
+MAX_POSITION_SPAN_M = 10.0
+#: Accepted median sampling rates (Hz); outside, ``t`` is probably not in seconds.
+MIN_RATE_HZ = 5.0
+MAX_RATE_HZ = 1e5
 #: Contact-state labels run ``1..N_STATES``.
 N_STATES = 4
 
@@ -284,7 +308,14 @@ def make_trial(
     _check_finite(q_arr, "quaternion", src)
 
     # --- time stamps: strictly increasing, no large gaps
-    dt = np.diff(t_arr)
+    with np.errstate(over="ignore", invalid="ignore"):
+        dt = np.diff(t_arr)
+    if not np.all(np.isfinite(dt)):
+        i = int(np.flatnonzero(~np.isfinite(dt))[0]) + 1
+        raise TrialError(
+            _msg(src, "t", f"step t[{i}] - t[{i - 1}] overflows ({_fmt(t_arr[i])} - "
+                 f"{_fmt(t_arr[i - 1])} s); time stamps must be seconds")
+        )
     bad = np.flatnonzero(dt <= 0)
     if bad.size:
         i = int(bad[0]) + 1
@@ -300,6 +331,18 @@ def make_trial(
             )
         raise TrialError(_msg(src, "t", problem))
     med = float(np.median(dt))
+    rate = 1.0 / med
+    if not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
+        hint = (
+            "time stamps look like milliseconds, microseconds or sample indices"
+            if rate < MIN_RATE_HZ
+            else "time stamps look like minutes or hours"
+        )
+        raise TrialError(
+            _msg(src, "t", f"median sampling rate is {rate:.3g} Hz (median step {_fmt(med)} s), "
+                 f"outside {MIN_RATE_HZ:g} Hz .. {MAX_RATE_HZ:g} Hz: {hint}; t must be in "
+                 f"seconds")
+        )
     j = int(np.argmax(dt))
     ratio = float(dt[j]) / med
     if ratio > MAX_GAP_RATIO:
@@ -346,6 +389,19 @@ def make_trial(
                 f"(divide by 1000)",
             )
         )
+    with np.errstate(over="ignore", invalid="ignore"):
+        span = np.ptp(p_arr, axis=0)
+    axis = int(np.argmax(span))
+    if span[axis] > MAX_POSITION_SPAN_M:
+        raise TrialError(
+            _msg(
+                src,
+                "position",
+                f"coordinate {'xyz'[axis]} spans {_fmt(span[axis])} m (limit "
+                f"{MAX_POSITION_SPAN_M:g} m): positions look like millimetres; positions "
+                f"must be in metres (divide by 1000)",
+            )
+        )
 
     # --- state labels
     s_out = None
@@ -388,6 +444,26 @@ def make_trial(
         name=str(name),
         source=source,
         truth=truth,
+    )
+
+
+def check_trial(trial: Any) -> Trial:
+    """Validate a :class:`Trial` (e.g. one constructed directly, which skips checks).
+
+    Returns a validated copy (the same data, quaternions normalised); raises :class:`TrialError` naming the
+    trial's source, the key and the problem, or ``TypeError`` if ``trial`` is not
+    a :class:`Trial`.
+    """
+    if not isinstance(trial, Trial):
+        raise TypeError(f"expected a contactjax Trial, got {type(trial).__name__}")
+    return make_trial(
+        trial.t,
+        trial.position,
+        trial.quaternion,
+        trial.state,
+        name=trial.name,
+        source=trial.source,
+        truth=trial.truth,
     )
 
 
@@ -523,13 +599,88 @@ def truth_path_for(path: str | os.PathLike) -> Path:
 _REQUIRED = ("t", "position", "quaternion")
 
 
-def load_trial(path: str | os.PathLike) -> Trial:
+def _check_member_header(data: Any, key: str, src: str) -> None:
+    """Refuse an npz member whose ``.npy`` header is unreadable, holds objects, or
+    promises more bytes than the member has -- before numpy allocates the array
+    (a corrupt or hostile header could otherwise ask for terabytes)."""
+    zf = getattr(data, "zip", None)
+    name = f"{key}.npy"
+    if zf is None or name not in zf.namelist():
+        return  # not a .npy member: numpy returns raw bytes, refused as a bytes array
+    size = zf.getinfo(name).file_size
+    with zf.open(name) as fh:
+        version = np.lib.format.read_magic(fh)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+        else:
+            shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+        header_len = fh.tell()
+    if dtype.hasobject:
+        raise TrialError(
+            _msg(src, key, "holds a pickled object array, which is refused for safety; "
+                 "save plain numeric arrays")
+        )
+    need = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    have = size - header_len
+    if need > have:
+        raise TrialError(
+            _msg(src, key, f"corrupt or truncated data: header promises shape {shape} "
+                 f"{dtype} ({need} bytes) but the member holds {have} bytes")
+        )
+
+
+def joints_to_pose(t: Any, joints: Any, robot: Any, source: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Tool poses of a joint-angle trial through the robot's forward kinematics.
+
+    Args:
+        t: ``(T,)`` time stamps (only their count is used here).
+        joints: ``(T, J)`` joint variables (rad for revolute, m for prismatic joints).
+        robot: a :class:`contactjax.kinematics.Chain`, a robot TOML path or a
+            built-in name (``"phantom"``).
+        source: origin named in error messages.
+
+    Returns:
+        ``(position (T, 3) m, quaternion (T, 4))`` as float64 numpy arrays.
+
+    Raises:
+        TrialError: non-numeric, wrong-shaped or non-finite joints, or a joint
+            count that differs from the robot's (key ``'joints'``).
+        contactjax.kinematics.RobotError: an invalid robot file.
+    """
+    from .kinematics import poses_from_joints, resolve_robot
+
+    src = source if source is not None else _ARRAY_INPUT
+    chain = resolve_robot(robot)
+    t_arr = _as_numeric(t, "t", src)
+    q_arr = _as_numeric(joints, "joints", src)
+    if t_arr.ndim != 1:
+        raise TrialError(_msg(src, "t", f"expected shape (T,), got {t_arr.shape}"))
+    n = int(t_arr.shape[0])
+    if q_arr.ndim != 2:
+        raise TrialError(_msg(src, "joints", f"expected shape (T, J), got {q_arr.shape}"))
+    if q_arr.shape[0] != n:
+        raise TrialError(
+            _msg(src, "joints", f"has {q_arr.shape[0]} rows but 't' has {n} samples "
+                 f"(shape {q_arr.shape})")
+        )
+    if q_arr.shape[1] != chain.n_joints:
+        raise TrialError(
+            _msg(src, "joints", f"has {q_arr.shape[1]} joint column(s) but robot "
+                 f"'{chain.name}' has {chain.n_joints} joints")
+        )
+    q_arr = q_arr.astype(np.float64)
+    _check_finite(q_arr, "joints", src)
+    return poses_from_joints(chain, q_arr)
+
+
+def load_trial(path: str | os.PathLike, robot: Any = None) -> Trial:
     """Load and validate a trial ``.npz`` (see the module docstring for the contract).
 
     Reads ``<stem>.truth.json`` beside the file when present. The returned trial
     has ``name`` = file stem and ``source`` = ``str(path)``. Unknown keys are
-    ignored. Trials holding ``joints`` but no pose are refused (forward
-    kinematics is not implemented in this version).
+    ignored. Trials holding ``joints`` but no pose are turned into poses by the
+    forward kinematics of ``robot`` (a :class:`contactjax.kinematics.Chain`, a
+    robot TOML path or ``"phantom"``); without ``robot`` they are refused.
 
     Raises:
         TrialError: missing file, not an npz archive, truncated/corrupt archive,
@@ -585,28 +736,35 @@ def load_trial(path: str | os.PathLike) -> Trial:
         raise TrialError(_msg(src, None, "expected an .npz archive of named arrays"))
 
     arrays: dict[str, np.ndarray] = {}
+    wanted: tuple[str, ...] = (*_REQUIRED, "state")
     with data:
         keys = list(data.files)
         missing = [k for k in _REQUIRED if k not in keys]
-        if missing:
-            has_pose = "position" in keys or "quaternion" in keys
-            if "joints" in keys and not has_pose:
+        has_pose = "position" in keys or "quaternion" in keys
+        if missing and "joints" in keys and "t" in keys and not has_pose:
+            if robot is None:
                 raise TrialError(
-                    _msg(src, "joints", "joint-angle trials need forward kinematics, which is "
-                         "not supported in this version; save the tool pose as 'position' "
-                         "(T,3) and 'quaternion' (T,4) instead")
+                    _msg(src, "joints", "joint-angle trial (no 'position'/'quaternion'): forward "
+                         "kinematics needs a robot model; pass robot= (a robot TOML file, "
+                         "'phantom' or a kinematics.Chain), or --robot FILE|phantom on the "
+                         "command line")
                 )
+            wanted, missing = ("t", "joints", "state"), []
+        if missing:
             listed = ", ".join(f"'{k}'" for k in missing)
             present = ", ".join(f"'{k}'" for k in keys) or "none"
             raise TrialError(
                 _msg(src, missing[0], f"missing (required key(s) {listed} not found; "
                      f"keys present: {present})")
             )
-        for k in (*_REQUIRED, "state"):
+        for k in wanted:
             if k not in keys:
                 continue
             try:
+                _check_member_header(data, k, src)
                 arrays[k] = data[k]
+            except TrialError:
+                raise
             except ValueError as exc:
                 if "pickle" in str(exc).lower() or "object" in str(exc).lower():
                     problem = ("holds a pickled object array, which is refused for safety; "
@@ -627,6 +785,10 @@ def load_trial(path: str | os.PathLike) -> Trial:
 
         truth = _read_json(tp, _terr)
 
+    if "joints" in arrays:
+        arrays["position"], arrays["quaternion"] = joints_to_pose(
+            arrays["t"], arrays["joints"], robot, src
+        )
     return make_trial(
         arrays["t"],
         arrays["position"],

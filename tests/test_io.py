@@ -337,7 +337,7 @@ def test_joints_only_file(tmp_path):
     path = _save_raw(tmp_path / "arm.npz", t=a["t"], joints=np.zeros((T, 7)))
     msg = _load_error(path)
     assert "arm.npz" in msg and "key 'joints'" in msg
-    assert "forward kinematics" in msg and "not supported in this version" in msg
+    assert "forward kinematics" in msg and "robot" in msg  # no robot= given
 
 
 def test_bad_truth_json(tmp_path):
