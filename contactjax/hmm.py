@@ -28,7 +28,12 @@ entries: every log-sum-exp over an all-`-inf` set returns `-inf` with a zero
 gradient. If the observations are impossible under the model (e.g. a whole
 emission row is `-inf`), the log-likelihood is `-inf`, the forward values are
 `-inf` (never NaN) from that step on, gradients are zero and posteriors are
-zero.
+zero; `viterbi` then returns `log_prob = -inf` and an in-range (but
+meaningless) path. That is the exact answer for the model as given. Callers
+that would rather skip such samples -- treat an observation impossible under
+every state, or a NaN emission row, as *missing* -- pass
+`mask=observable_mask(log_emis, mask)`; the pipeline (`segment.analyze`) does
+so, so one bad sample can never turn a whole segmentation into state 0.
 """
 
 from __future__ import annotations
@@ -48,6 +53,7 @@ __all__ = [
     "log_likelihood",
     "posteriors",
     "path_log_prob",
+    "observable_mask",
     "gaussian_log_emissions",
     "batched_viterbi",
     "batched_log_likelihood",
@@ -429,6 +435,39 @@ def path_log_prob(
     tr_terms = log_trans[path[:-1], path[1:]]
     tr_terms = jnp.where(valid[1:], tr_terms, jnp.zeros((), tr_terms.dtype))
     return log_init[path[0]] + jnp.sum(e_terms) + jnp.sum(tr_terms)
+
+
+def observable_mask(
+    log_emis: Float[ArrayLike, "T K"], mask: Bool[ArrayLike, " T"] | None = None
+) -> Bool[Array, " T"]:
+    """Observation mask with uninformative emission rows marked missing.
+
+    A row is kept when it is observed in `mask` (all observed if `None`), holds
+    no NaN and gives at least one state a finite score. Rows where every state
+    is `-inf` (an observation impossible under the model) or any entry is NaN
+    become missing, so `viterbi` / `forward` skip them instead of returning a
+    `-inf` likelihood (or NaN).
+
+    **Arguments:**
+
+    - `log_emis`: `(T, K)` log emission scores.
+    - `mask`: optional `(T,)` boolean, `False` = already missing.
+
+    **Returns:** `(T,)` boolean mask, `False` where the observation is missing.
+    """
+    log_emis = jnp.asarray(log_emis)
+    if log_emis.ndim != 2:
+        raise ValueError(f"observable_mask: log_emis must be (T, K), got {_shape_str(log_emis)}.")
+    T = log_emis.shape[0]
+    ok = jnp.any(log_emis > -jnp.inf, axis=1) & ~jnp.any(jnp.isnan(log_emis), axis=1)
+    if mask is not None:
+        mask = jnp.asarray(mask)
+        if mask.shape != (T,):
+            raise ValueError(
+                f"observable_mask: mask must have shape (T,) = ({T},), got {_shape_str(mask)}."
+            )
+        ok = ok & mask.astype(bool)
+    return ok
 
 
 def gaussian_log_emissions(
