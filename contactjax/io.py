@@ -358,7 +358,8 @@ def make_trial(
         )
 
     # --- quaternions: unit within tolerance, then normalise
-    norms = np.linalg.norm(q_arr, axis=1)
+    with np.errstate(over="ignore"):  # huge rows give norm inf, refused below
+        norms = np.linalg.norm(q_arr, axis=1)
     off = np.abs(norms - 1.0) > QUAT_NORM_TOL
     if off.any():
         i = int(np.flatnonzero(off)[0])
@@ -599,6 +600,17 @@ def truth_path_for(path: str | os.PathLike) -> Path:
 _REQUIRED = ("t", "position", "quaternion")
 
 
+def _np_load_closing(p: Path) -> tuple[Any, Any]:
+    """``np.load`` (``allow_pickle=False``) on a handle we own: closed if loading fails
+    (numpy leaks its own handle when the zip directory is unreadable)."""
+    fh = open(p, "rb")
+    try:
+        return np.load(fh, allow_pickle=False), fh
+    except BaseException:
+        fh.close()
+        raise
+
+
 def _check_member_header(data: Any, key: str, src: str) -> None:
     """Refuse an npz member whose ``.npy`` header is unreadable, holds objects, or
     promises more bytes than the member has -- before numpy allocates the array
@@ -714,7 +726,7 @@ def load_trial(path: str | os.PathLike, robot: Any = None) -> Trial:
         )
 
     try:
-        data = np.load(p, allow_pickle=False)
+        data, fh = _np_load_closing(p)
     except ValueError as exc:
         raise TrialError(_msg(src, None, f"not a valid .npz archive ({exc})")) from None
     except zipfile.BadZipFile as exc:
@@ -737,7 +749,7 @@ def load_trial(path: str | os.PathLike, robot: Any = None) -> Trial:
 
     arrays: dict[str, np.ndarray] = {}
     wanted: tuple[str, ...] = (*_REQUIRED, "state")
-    with data:
+    with fh, data:
         keys = list(data.files)
         missing = [k for k in _REQUIRED if k not in keys]
         has_pose = "position" in keys or "quaternion" in keys

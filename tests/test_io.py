@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -498,3 +500,102 @@ def test_read_json_errors(tmp_path):
     arr.write_text("[1]")
     with pytest.raises(ResultError, match=r"arr\.json: expected a JSON object"):
         read_json(arr)
+
+
+# ---------------------------------------------------------------------- hardening (issue 6)
+
+
+@pytest.mark.parametrize("scale,needle", [(1000.0, "milliseconds"), (1e6, "milliseconds"),
+                                          (1e-4, "minutes or hours")])
+def test_time_not_in_seconds_refused(tmp_path, scale, needle):
+    msg = _bad_file(tmp_path, "units.npz", t=_arrays()["t"] * scale)
+    assert "units.npz" in msg and "key 't'" in msg and "median sampling rate" in msg
+    assert needle in msg and "seconds" in msg
+
+
+def test_rate_limits_are_inclusive_of_the_contract_range():
+    a = _arrays()
+    for rate in (cio.MIN_RATE_HZ * 1.01, 25.0, 1000.0, cio.MAX_RATE_HZ * 0.99):
+        t = np.arange(T) / rate
+        assert make_trial(t, a["position"], a["quaternion"]).rate == pytest.approx(rate)
+
+
+def test_time_step_overflow_refused():
+    a = _arrays(n=3)
+    with pytest.raises(TrialError, match=r"key 't': step t\[1\] - t\[0\] overflows"):
+        make_trial([-1e308, 1e308, 1.5e308], a["position"], a["quaternion"])
+
+
+def test_millimetres_near_origin_refused_by_span(tmp_path):
+    p = _arrays()["position"]
+    p = (p - p.mean(axis=0)) * 1000.0 * 20  # median |x| small, but spans tens of "metres"
+    assert np.median(np.abs(p)) < cio.MAX_MEDIAN_ABS_POSITION_M
+    msg = _bad_file(tmp_path, "mm0.npz", position=p)
+    assert "key 'position'" in msg and "spans" in msg and "millimetres" in msg
+
+
+def test_huge_position_values_refused_without_warnings():
+    a = _arrays()
+    p = a["position"].copy()
+    p[:, 0] = np.where(np.arange(T) % 2, 1e308, -1e308)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(TrialError, match="key 'position'"):
+            make_trial(a["t"], p, a["quaternion"])
+
+
+def test_check_trial_validates_a_directly_built_trial():
+    a = _arrays()
+    good = Trial(t=a["t"], position=a["position"], quaternion=a["quaternion"] * 1.0005,
+                 name="raw", source="raw.npz")
+    out = cio.check_trial(good)
+    np.testing.assert_allclose(np.linalg.norm(out.quaternion, axis=1), 1.0, atol=1e-12)
+    assert out.source == "raw.npz" and out.name == "raw"
+    bad = Trial(t=a["t"][::-1].copy(), position=a["position"], quaternion=a["quaternion"],
+                source="raw.npz")
+    with pytest.raises(TrialError, match=r"raw\.npz: key 't': not strictly increasing"):
+        cio.check_trial(bad)
+    with pytest.raises(TypeError, match="expected a contactjax Trial"):
+        cio.check_trial({"t": a["t"]})
+
+
+def test_header_promising_more_data_than_stored(tmp_path):
+    import io as stdio
+    import zipfile
+
+    a = _arrays()
+    raw = stdio.BytesIO()
+    np.save(raw, a["t"])
+    b = raw.getvalue().replace(f"({T},)".encode(), f"({T * 1000},)".encode())
+    path = tmp_path / "short_member.npz"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("t.npy", b)
+        for k in ("position", "quaternion"):
+            m = stdio.BytesIO()
+            np.save(m, a[k])
+            z.writestr(f"{k}.npy", m.getvalue())
+    msg = _load_error(path)
+    assert "short_member.npz" in msg and "key 't'" in msg and "header promises" in msg
+
+
+def _open_files_on(path) -> int:
+    fd_dir = Path("/proc/self/fd")
+    return sum(1 for f in fd_dir.iterdir() if os.path.realpath(f) == os.path.realpath(path))
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="needs /proc/self/fd")
+def test_failed_loads_close_the_file(tmp_path):
+    """numpy leaks its handle on an unreadable zip directory; load_trial must not."""
+    good = tmp_path / "g.npz"
+    save_trial(good, make_trial(**{k: v for k, v in _arrays().items() if k != "state"}))
+    data = good.read_bytes()
+    bad = tmp_path / "cut.npz"
+    bad.write_bytes(data[: len(data) // 2])
+    errors = []
+    for _ in range(3):
+        try:
+            load_trial(bad)
+        except TrialError as e:
+            errors.append(e)  # keep the exceptions (and their frames) alive
+    assert len(errors) == 3 and "corrupt or truncated" in str(errors[0])
+    assert _open_files_on(bad) == 0
