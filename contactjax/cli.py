@@ -1,4 +1,4 @@
-"""Command-line interface: ``contactjax demo | simulate | analyze``."""
+"""Command-line interface: ``contactjax demo | simulate | analyze | convert``."""
 
 from __future__ import annotations
 
@@ -13,7 +13,9 @@ def _expand(inputs: list[str]) -> list[Path]:
     out: list[Path] = []
     for item in inputs:
         p = Path(item)
-        if p.is_dir():
+        if p.is_dir() and (p / "metadata.yaml").is_file():
+            out.append(p)  # a ROS 2 bag directory is one trial
+        elif p.is_dir():
             out.extend(sorted(p.glob("*.npz")))
         elif any(ch in item for ch in "*?["):
             out.extend(Path(x) for x in sorted(glob.glob(item)))
@@ -44,8 +46,32 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def cmd_convert(args) -> int:
+    """Read any supported input and write it as an NPZ trial (+ truth JSON when present)."""
+    from .io import TrialError, save_trial
+    from .readers import load_from_args
+
+    out = Path(args.out)
+    if out.suffix.lower() != ".npz":
+        print(f"error: --out {out}: must end in .npz", file=sys.stderr)
+        return 2
+    try:
+        trial = load_from_args(args.input, args)
+        save_trial(out, trial)
+    except TrialError as e:
+        print("error: " + " ".join(str(e).split()), file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f"error: --out {out}: cannot write ({e.strerror or e})", file=sys.stderr)
+        return 2
+    labels = "with state labels" if trial.state is not None else "no state labels"
+    print(f"wrote {out} ({trial.n_samples} samples, {trial.duration:.4g} s at {trial.rate:.4g} Hz, {labels})")
+    return 0
+
+
 def cmd_analyze(args) -> int:
-    from .io import TrialError, load_trial
+    from .io import TrialError
+    from .readers import load_from_args
     from .metrics import frame_accuracy
     from .segment import AnalysisConfig, AnalysisError, analyze
 
@@ -59,7 +85,7 @@ def cmd_analyze(args) -> int:
     failures = 0
     for path in _progress(paths, len(paths), "analyze"):
         try:
-            trial = load_trial(path)
+            trial = load_from_args(path, args)
             res = analyze(trial, cfg)
         except (TrialError, AnalysisError) as e:
             print(f"error: {e}", file=sys.stderr)
@@ -93,6 +119,8 @@ def cmd_demo(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .readers import add_input_options
+
     ap = argparse.ArgumentParser(
         prog="contactjax",
         description="Contact states and contact geometry of a held peg from recorded tool poses.",
@@ -115,11 +143,21 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate)
 
     a = sub.add_parser("analyze", help="segment trials and estimate geometry; writes DIR/<stem>.json")
-    a.add_argument("trials", nargs="+", help="trial files (.npz), folders or globs")
+    a.add_argument(
+        "trials", nargs="+",
+        help="trial files (.npz, .csv, .bag, .db3, .mcap), ROS 2 bag folders, folders of .npz, or globs",
+    )
     a.add_argument("--out", required=True, help="output folder for result JSON files")
     a.add_argument("--preset", default="flexible", choices=["flexible", "rigid"])
     a.add_argument("--window", type=float, default=0.5, help="window length (s)")
+    add_input_options(a)
     a.set_defaults(func=cmd_analyze)
+
+    c = sub.add_parser("convert", help="read a CSV, ROS bag or joint-angle trial and write it as an NPZ trial")
+    c.add_argument("input", help="trial file (.npz, .csv, .bag, .db3, .mcap) or ROS 2 bag folder")
+    c.add_argument("--out", required=True, help="output trial file (.npz); <stem>.truth.json is written beside it when the input has one")
+    add_input_options(c)
+    c.set_defaults(func=cmd_convert)
     return ap
 
 

@@ -153,6 +153,7 @@ def _trans(x, y, z):
     )
 
 
+@jax.jit
 def fk_matrix(chain: Chain, q: Float[Array, " J"]) -> Float[Array, "4 4"]:
     """Tool pose in the world as a ``(4, 4)`` homogeneous matrix, for one joint vector.
 
@@ -217,6 +218,7 @@ def _fk_one(chain: Chain, q: Float[Array, " J"]) -> tuple[Float[Array, "3"], Flo
     return m[:3, 3], rotmat_to_quat(m[:3, :3])
 
 
+@jax.jit
 def fk(chain: Chain, q: Float[Array, "*batch J"]) -> tuple[Float[Array, "*batch 3"], Float[Array, "*batch 4"]]:
     """Tool poses from joint variables.
 
@@ -229,8 +231,8 @@ def fk(chain: Chain, q: Float[Array, "*batch J"]) -> tuple[Float[Array, "*batch 
         world and scalar-first unit quaternion (tool -> world). Quaternion signs
         are per sample (see :func:`poses_from_joints` for a continuous sequence).
 
-    Differentiable in ``q`` and in the chain's arrays; ``jit`` and ``vmap``
-    compatible.
+    Jit-compiled (one compile per chain structure and ``q`` shape); differentiable
+    in ``q`` and in the chain's arrays; ``vmap`` compatible.
     """
     q = jnp.asarray(q)
     if q.ndim == 0 or q.shape[-1] != chain.n_joints:
@@ -241,9 +243,6 @@ def fk(chain: Chain, q: Float[Array, "*batch J"]) -> tuple[Float[Array, "*batch 
     flat = q.reshape((-1, chain.n_joints))
     pos, quat = jax.vmap(_fk_one, in_axes=(None, 0))(chain, flat)
     return pos.reshape(batch + (3,)), quat.reshape(batch + (4,))
-
-
-_fk_jit = jax.jit(fk)
 
 
 def poses_from_joints(chain: Chain, joints: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -259,7 +258,7 @@ def poses_from_joints(chain: Chain, joints: Any) -> tuple[np.ndarray, np.ndarray
         hemisphere as its predecessor (the rotation is unchanged).
     """
     q = np.asarray(joints, dtype=np.float64)
-    pos, quat = _fk_jit(chain, jnp.asarray(q))
+    pos, quat = fk(chain, jnp.asarray(q))
     pos = np.array(pos, dtype=np.float64)
     quat = np.array(quat, dtype=np.float64)
     if quat.shape[0]:
