@@ -153,6 +153,12 @@ def _trans(x, y, z):
     )
 
 
+def _float(q) -> Array:
+    """``q`` as a floating array (integer joint angles would truncate the transforms)."""
+    q = jnp.asarray(q)
+    return q if jnp.issubdtype(q.dtype, jnp.floating) else q.astype(jnp.asarray(0.0).dtype)
+
+
 @jax.jit
 def fk_matrix(chain: Chain, q: Float[Array, " J"]) -> Float[Array, "4 4"]:
     """Tool pose in the world as a ``(4, 4)`` homogeneous matrix, for one joint vector.
@@ -164,7 +170,7 @@ def fk_matrix(chain: Chain, q: Float[Array, " J"]) -> Float[Array, "4 4"]:
     Returns:
         ``base @ A_1(q_1) @ ... @ A_J(q_J) @ tool`` (translation in metres).
     """
-    q = jnp.asarray(q)
+    q = _float(q)
     zero = jnp.zeros((), dtype=q.dtype)
     m = chain.base.astype(q.dtype)
     for i, is_prismatic in enumerate(chain.prismatic):
@@ -234,7 +240,7 @@ def fk(chain: Chain, q: Float[Array, "*batch J"]) -> tuple[Float[Array, "*batch 
     Jit-compiled (one compile per chain structure and ``q`` shape); differentiable
     in ``q`` and in the chain's arrays; ``vmap`` compatible.
     """
-    q = jnp.asarray(q)
+    q = _float(q)
     if q.ndim == 0 or q.shape[-1] != chain.n_joints:
         raise ValueError(
             f"q must have shape (..., {chain.n_joints}) for robot {chain.name!r}, got {q.shape}"

@@ -212,6 +212,8 @@ def test_vmap_jit_batch_shapes():
     pos_v, quat_v = jax.jit(jax.vmap(lambda x: fk(chain, x)))(jnp.asarray(q))
     np.testing.assert_allclose(pos_b, pos_v, atol=1e-15)
     np.testing.assert_allclose(quat_b, quat_v, atol=1e-15)
+    # integer joint angles are promoted, not truncated
+    np.testing.assert_allclose(fk(chain, np.zeros((2, 6), dtype=int))[0], fk(chain, np.zeros((2, 6)))[0])
     with pytest.raises(ValueError, match=r"shape \(\.\.\., 6\)"):
         fk(chain, q[..., :5])
 

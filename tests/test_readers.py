@@ -322,8 +322,10 @@ def test_csv_values_validated_by_make_trial(tmp_path):
     p.write_text("t,x,y,z,qw,qx,qy,qz,state\n0,0,0,0,1,0,0,0,1\n0.1,0,0,0,1,0,0,0,7\n")
     msg = _err(read_csv, p)
     assert str(p) in msg and "key 'state'" in msg and "outside the labels" in msg
-    p.write_text("t,x,y,z,qw,qx,qy,qz\n0,0,0,0,1,0,0,0\n0,0,0,0,1,0,0,0\n")
-    assert "duplicated time stamp" in _err(read_csv, p)
+    assert "sample 1 is line 3 of the file" in msg
+    p.write_text("t,x,y,z,qw,qx,qy,qz\n\n0,0,0,0,1,0,0,0\n0,0,0,0,1,0,0,0\n")
+    msg = _err(read_csv, p)
+    assert "duplicated time stamp" in msg and "sample 1 is line 4" in msg
 
 
 def test_csv_joints_need_robot(tmp_path):

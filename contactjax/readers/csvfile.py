@@ -30,7 +30,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..io import Trial, joints_to_pose, make_trial
+from ..io import Trial, TrialError, joints_to_pose, make_trial
 from ._common import ReaderError, read_truth
 
 __all__ = ["read_csv", "parse_columns", "COLUMN_KEYS"]
@@ -278,7 +278,15 @@ def read_csv(
         quaternion = np.column_stack(
             [_column(src, header, rows, names[k]) for k in ("qw", "qx", "qy", "qz")]
         )
-    return make_trial(
-        t, position, quaternion, state,
-        name=name if name is not None else p.stem, source=src, truth=read_truth(p, src),
-    )
+    truth = read_truth(p, src)
+    try:
+        return make_trial(
+            t, position, quaternion, state,
+            name=name if name is not None else p.stem, source=src, truth=truth,
+        )
+    except TrialError as exc:
+        # make_trial counts samples from 0; name the line of the file as well
+        m = re.search(r"\b(?:row|index) (\d+)\b", str(exc))
+        if m is None or not 0 <= int(m.group(1)) < len(rows):
+            raise
+        raise TrialError(f"{exc} [sample {m.group(1)} is line {rows[int(m.group(1))][0]} of the file]") from None

@@ -160,7 +160,8 @@ def read_bag(
     except ReaderError:
         raise
     except Exception as exc:  # rosbags raises several unrelated types for bad files
-        raise ReaderError(f"{src}: cannot be read as a ROS bag ({type(exc).__name__}: {exc})") from None
+        detail = " ".join(str(exc).split())  # rosbags messages may span lines
+        raise ReaderError(f"{src}: cannot be read as a ROS bag ({type(exc).__name__}: {detail})") from None
 
     def pair_txt(pr):
         return pr[0] if pr[1] is None else f"{pr[0]} -> {pr[1]}"
