@@ -31,6 +31,8 @@ Robot files are TOML (read with :mod:`tomllib`); lengths in metres, angles in
     d = 0.0                        # link offset (m)
     offset = 0.0                   # joint-angle offset (theta = q + offset)
     type = "revolute"              # or "prismatic" (then q is added to d, in m)
+    name = "shoulder"              # optional (default q1, q2, ...): matched against
+                                   # sensor_msgs/JointState names in ROS bags
 
     [base]                         # optional: robot base in the world frame
     translation = [0.0, 0.0, 0.0]  # m
@@ -106,6 +108,8 @@ class Chain(eqx.Module):
         prismatic: per joint, ``True`` for a prismatic joint (static).
         convention: ``"standard"`` or ``"modified"`` DH (static).
         name: model name (static).
+        joint_names: one name per joint (static; default ``q1..qJ``), matched
+            against ``sensor_msgs/JointState`` names in bags.
     """
 
     a: Float[Array, " J"]
@@ -117,6 +121,7 @@ class Chain(eqx.Module):
     prismatic: tuple[bool, ...] = eqx.field(static=True)
     convention: str = eqx.field(static=True, default="standard")
     name: str = eqx.field(static=True, default="robot")
+    joint_names: tuple[str, ...] = eqx.field(static=True, default=())
 
     @property
     def n_joints(self) -> int:
@@ -318,6 +323,7 @@ def make_chain(
     base: Any = None,
     tool: Any = None,
     name: str = "robot",
+    joint_names: Any = None,
 ) -> Chain:
     """Build a :class:`Chain` from DH columns (metres, radians).
 
@@ -327,6 +333,7 @@ def make_chain(
         convention: ``"standard"`` or ``"modified"``.
         base, tool: ``(4, 4)`` homogeneous transforms (default identity).
         name: model name.
+        joint_names: ``(J,)`` names (default ``q1..qJ``).
     """
     a = np.asarray(a, dtype=np.float64).reshape(-1)
     n = a.shape[0]
@@ -357,7 +364,19 @@ def make_chain(
         prismatic=pris,
         convention=convention,
         name=str(name),
+        joint_names=_joint_names(joint_names, n, name),
     )
+
+
+def _joint_names(names: Any, n: int, src: str) -> tuple[str, ...]:
+    if names is None:
+        return tuple(f"q{i + 1}" for i in range(n))
+    out = tuple(str(x) for x in names)
+    if len(out) != n:
+        raise RobotError(f"{src}: 'joint_names' has {len(out)} entries, 'a' has {n}")
+    if len(set(out)) != n:
+        raise RobotError(f"{src}: joint names must be distinct, got {list(out)}")
+    return out
 
 
 def _number(v: Any, src: str, key: str) -> float:
@@ -423,6 +442,7 @@ def chain_from_dict(cfg: dict, src: str = "<robot>") -> Chain:
         )
     cols: dict[str, list[float]] = {"a": [], "alpha": [], "d": [], "offset": []}
     pris = []
+    names: list[str] = []
     for i, j in enumerate(joints):
         key = f"joint[{i}]"
         unknown = sorted(set(j) - {"a", "alpha", "d", "offset", "type", "name"})
@@ -443,11 +463,16 @@ def chain_from_dict(cfg: dict, src: str = "<robot>") -> Chain:
         # a prismatic joint's offset is the fixed angle theta; a revolute one's is added to q
         cols["offset"].append(off * to_rad)
         pris.append(kind == "prismatic")
+        jname = j.get("name", f"q{i + 1}")
+        if not isinstance(jname, str) or not jname:
+            raise RobotError(f"{src}: key '{key}.name': expected a non-empty string, got {jname!r}")
+        names.append(jname)
     base = _transform(cfg["base"], src, "base", to_rad) if "base" in cfg else None
     tool = _transform(cfg["tool"], src, "tool", to_rad) if "tool" in cfg else None
     return make_chain(
         cols["a"], cols["alpha"], cols["d"], cols["offset"],
         prismatic=pris, convention=convention, base=base, tool=tool, name=name,
+        joint_names=names,
     )
 
 

@@ -400,3 +400,48 @@ def test_npz_joints_without_robot_is_refused(tmp_path):
     msg = _err(load_trial, p)
     assert "key 'joints'" in msg and "robot" in msg
     assert math.isclose(load_any(p, robot="phantom").position[0, 0], 0.14)
+
+
+# --------------------------------------------------------------------------- JointState
+
+
+def write_joint_bag(path, t, q, names, ros1, topic="/joint_states", order=None):
+    """Bag of sensor_msgs/JointState; ``order`` permutes the joints inside each message."""
+    ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    js = ts.types["sensor_msgs/msg/JointState"]
+    mt = "sensor_msgs/msg/JointState"
+    ns = np.round(np.asarray(t) * 1e9).astype(np.int64)
+    order = np.arange(q.shape[1]) if order is None else np.asarray(order)
+    ser = ts.serialize_ros1 if ros1 else ts.serialize_cdr
+    writer = Writer1(Path(path)) if ros1 else Writer2(Path(path), version=9)
+    with writer as w:
+        conn = w.add_connection(topic, mt, typestore=ts)
+        for k in range(len(t)):
+            pos = np.asarray(q[k])[order] if names else np.asarray(q[k])
+            msg = js(header=_header(ts, ns[k], "", ros1), name=[names[i] for i in order] if names else [],
+                     position=pos, velocity=np.zeros(0), effort=np.zeros(0))
+            w.write(conn, EPOCH_NS + int(ns[k]), ser(msg, mt))
+
+
+def test_joint_state_bags_through_fk(tmp_path):
+    from contactjax.kinematics import phantom
+
+    chain = phantom()
+    t = np.arange(80) / 100.0
+    q = 0.4 * np.sin(np.outer(t, [1.0, 2.0, 3.0, 1.5, 2.5, 0.5]) + 0.3)
+    np.savez(tmp_path / "ref.npz", t=t, joints=q)
+    ref = load_trial(tmp_path / "ref.npz", robot="phantom")
+    # ROS 2: named joints in shuffled order plus one the robot does not have
+    names = [*chain.joint_names, "gripper"]
+    q7 = np.column_stack([q, np.full(len(t), 0.7)])
+    write_joint_bag(tmp_path / "js2", t, q7, names, ros1=False, order=[6, 3, 0, 5, 1, 4, 2])
+    got = load_any(tmp_path / "js2", robot="phantom")
+    _assert_same(got, ref, state=False)
+    # ROS 1: unnamed positions, taken in order
+    write_joint_bag(tmp_path / "js1.bag", t, q, [], ros1=True)
+    _assert_same(load_any(tmp_path / "js1.bag", robot=chain), ref, state=False)
+    # errors: no robot; names that do not match the robot's
+    assert "needs a robot model" in _err(load_any, tmp_path / "js1.bag")
+    write_joint_bag(tmp_path / "bad", t, q, [f"j{i}" for i in range(6)], ros1=False)
+    msg = _err(load_any, tmp_path / "bad", robot="phantom")
+    assert "j0, j1" in msg and "base_yaw" in msg and "[[joint]]" in msg

@@ -85,7 +85,8 @@ def load_any(
 
     Args:
         path: ``.npz``, ``.csv``, ``.bag``, ``.db3``, ``.mcap`` or a ROS 2 bag directory.
-        robot: robot for joint-angle trials (NPZ ``joints``, CSV ``q1..qJ``): a
+        robot: robot for joint-angle trials (NPZ ``joints``, CSV ``q1..qJ``, bag
+            ``sensor_msgs/JointState`` topics): a
             :class:`contactjax.kinematics.Chain`, a robot TOML path or ``"phantom"``.
             Pose trials ignore it.
         topic, parent, child: bag options (see :func:`read_bag`).
@@ -125,7 +126,7 @@ def load_any(
         )
     if suffix in _BAG_SUFFIXES or is_ros2_bag_dir(p):
         _refuse(src, "ROS bag", opts, _CSV_OPTIONS)
-        return read_bag(p, topic=topic, parent=parent, child=child, name=name)
+        return read_bag(p, topic=topic, parent=parent, child=child, robot=robot, name=name)
     if not p.exists():
         raise ReaderError(f"{src}: file not found")
     raise ReaderError(
@@ -143,7 +144,7 @@ def add_input_options(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     g = parser.add_argument_group(
         "input options", "how CSV files, ROS bags and joint-angle trials are read"
     )
-    g.add_argument("--topic", help="bag topic with the tool pose (PoseStamped, TransformStamped or /tf)")
+    g.add_argument("--topic", help="bag topic with the tool pose (PoseStamped, TransformStamped, /tf) or JointState (with --robot)")
     g.add_argument("--parent", help="parent frame id (TransformStamped, /tf; PoseStamped header.frame_id)")
     g.add_argument("--child", help="child frame id (TransformStamped, /tf)")
     g.add_argument(
@@ -158,7 +159,7 @@ def add_input_options(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     g.add_argument("--units", choices=["m", "mm"], default=None, help="CSV position units (default m)")
     g.add_argument(
         "--robot", metavar="FILE|phantom",
-        help="robot for joint-angle trials (NPZ 'joints', CSV q1..qJ): a DH TOML file or 'phantom'",
+        help="robot for joint-angle trials (NPZ 'joints', CSV q1..qJ, bag JointState): a DH TOML file or 'phantom'",
     )
     return parser
 

@@ -8,8 +8,13 @@ Supported message types on the chosen topic:
   ``header.frame_id``;
 * ``geometry_msgs/msg/TransformStamped``: ``header.frame_id`` (parent) ->
   ``child_frame_id`` (child);
-* ``tf2_msgs/msg/TFMessage`` (``/tf``; also ROS 1's old ``tf/tfMessage``): the transforms from ``parent`` to
-  ``child``; when only one frame pair is on the topic it is chosen by itself.
+* ``tf2_msgs/msg/TFMessage`` (``/tf``; also ROS 1's old ``tf/tfMessage``): the
+  transforms from ``parent`` to ``child``; when only one frame pair is on the
+  topic it is chosen by itself;
+* ``sensor_msgs/msg/JointState``: joint positions, turned into tool poses by a
+  robot's forward kinematics (``robot=``). Joints are matched by the names of the
+  robot file's ``[[joint]]`` tables; messages without names must hold exactly J
+  positions, taken in order.
 
 Time is the message *header* stamp (not the recording time), relative to the
 first sample: ``t = (stamp_ns - first_stamp_ns) / 1e9`` in exact integer
@@ -23,19 +28,21 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from ..io import Trial, make_trial
+from ..io import Trial, joints_to_pose, make_trial
 from ._common import ReaderError, read_truth
 
-__all__ = ["read_bag", "is_ros2_bag_dir", "POSE_STAMPED", "TRANSFORM_STAMPED", "TF_MESSAGE"]
+__all__ = ["read_bag", "is_ros2_bag_dir", "POSE_STAMPED", "TRANSFORM_STAMPED", "TF_MESSAGE", "JOINT_STATE"]
 
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 TRANSFORM_STAMPED = "geometry_msgs/msg/TransformStamped"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+JOINT_STATE = "sensor_msgs/msg/JointState"
 _TF_TYPES = (TF_MESSAGE, "tf/msg/tfMessage")  # the second: ROS 1 before Hydro
-_SUPPORTED = (POSE_STAMPED, TRANSFORM_STAMPED, *_TF_TYPES)
+_SUPPORTED = (POSE_STAMPED, TRANSFORM_STAMPED, *_TF_TYPES, JOINT_STATE)
 
 
 def is_ros2_bag_dir(path: str | os.PathLike) -> bool:
@@ -91,6 +98,7 @@ def read_bag(
     topic: str | None = None,
     parent: str | None = None,
     child: str | None = None,
+    robot: Any = None,
     name: str | None = None,
 ) -> Trial:
     """Read the tool pose from one topic of a ROS 1 or ROS 2 bag.
@@ -101,6 +109,8 @@ def read_bag(
             supported type (``/tf_static`` is not considered).
         parent, child: frame ids for ``TransformStamped`` and ``/tf`` topics
             (``parent`` also filters ``PoseStamped`` by ``header.frame_id``).
+        robot: robot for ``JointState`` topics (a
+            :class:`contactjax.kinematics.Chain`, TOML path or ``"phantom"``).
         name: trial name (default: file or directory stem).
 
     Returns:
@@ -130,6 +140,11 @@ def read_bag(
             topics = reader.topics
             chosen = _choose_topic(src, topics, topic)
             msgtype = topics[chosen].msgtype
+            rows = []
+            if msgtype == JOINT_STATE and (parent is not None or child is not None):
+                raise ReaderError(
+                    f"{src}: topic '{chosen}': --parent/--child do not apply to {JOINT_STATE}"
+                )
             if msgtype == POSE_STAMPED and child is not None:
                 raise ReaderError(
                     f"{src}: topic '{chosen}': child= (--child) applies to TransformStamped and "
@@ -138,6 +153,11 @@ def read_bag(
             conns = [c for c in reader.connections if c.topic == chosen]
             for conn, _, raw in reader.messages(connections=conns):
                 msg = reader.deserialize(raw, conn.msgtype)
+                if msgtype == JOINT_STATE:
+                    st = msg.header.stamp
+                    rows.append((int(st.sec) * 1_000_000_000 + int(st.nanosec), tuple(msg.name),
+                                 np.asarray(msg.position, dtype=np.float64)))
+                    continue
                 if msgtype == POSE_STAMPED:
                     items = [(msg.header, None, msg.pose.position, msg.pose.orientation)]
                 elif msgtype == TRANSFORM_STAMPED:
@@ -163,6 +183,9 @@ def read_bag(
         detail = " ".join(str(exc).split())  # rosbags messages may span lines
         raise ReaderError(f"{src}: cannot be read as a ROS bag ({type(exc).__name__}: {detail})") from None
 
+    if msgtype == JOINT_STATE:
+        return _joint_trial(src, p, chosen, rows, robot, name)
+
     def pair_txt(pr):
         return pr[0] if pr[1] is None else f"{pr[0]} -> {pr[1]}"
 
@@ -182,20 +205,63 @@ def read_bag(
             f"{src}: topic '{chosen}': several frame pairs ({', '.join(pair_txt(k) for k in matched)}); "
             "choose one with --parent and --child (parent=, child=)"
         )
+    t, order = _times(src, chosen, stamps)
+    data = np.asarray([x[1:] for x in poses], dtype=np.float64)[order]
+    return make_trial(
+        t, data[:, 0:3], data[:, 3:7],
+        name=name if name is not None else p.stem, source=src, truth=read_truth(p, src),
+    )
+
+
+def _times(src: str, topic: str, stamps: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Seconds since the first stamp (exact integer ns arithmetic) and the sort order."""
     ns = np.asarray(stamps, dtype=np.int64)
     order = np.argsort(ns, kind="stable")
     ns = ns[order]
-    data = np.asarray([x[1:] for x in poses], dtype=np.float64)[order]
     dup = np.flatnonzero(np.diff(ns) == 0)
     if dup.size:
         i = int(dup[0]) + 1
         extra = " (are the header stamps set?)" if ns[0] == ns[-1] else ""
         raise ReaderError(
-            f"{src}: topic '{chosen}': duplicate header stamp {ns[i] / 1e9:.9f} s at samples "
+            f"{src}: topic '{topic}': duplicate header stamp {ns[i] / 1e9:.9f} s at samples "
             f"{i - 1} and {i} ({dup.size} duplicate(s) in total){extra}"
         )
-    t = (ns - ns[0]).astype(np.float64) / 1e9
+    return (ns - ns[0]).astype(np.float64) / 1e9, order
+
+
+def _joint_trial(src: str, p: Path, topic: str, rows: list, robot: Any, name: str | None) -> Trial:
+    """A trial from ``JointState`` rows ``(stamp_ns, names, positions)`` through FK."""
+    from ..kinematics import resolve_robot
+
+    if not rows:
+        raise ReaderError(f"{src}: topic '{topic}': has no messages")
+    if robot is None:
+        raise ReaderError(
+            f"{src}: topic '{topic}': {JOINT_STATE} needs a robot model for forward kinematics; "
+            "pass robot= (a robot TOML file or 'phantom'), or --robot FILE|phantom"
+        )
+    chain = resolve_robot(robot)
+    want = chain.joint_names
+    q = np.empty((len(rows), len(want)))
+    for k, (_, names, pos) in enumerate(rows):
+        if names:
+            if len(names) != len(pos) or not set(want) <= set(names):
+                raise ReaderError(
+                    f"{src}: topic '{topic}': message {k} has joints {', '.join(names)} "
+                    f"({len(pos)} position(s)); robot '{chain.name}' needs {', '.join(want)} "
+                    "(name the robot file's [[joint]] tables as in the bag)"
+                )
+            q[k] = pos[[names.index(n) for n in want]]
+        elif pos.shape[0] == len(want):
+            q[k] = pos
+        else:
+            raise ReaderError(
+                f"{src}: topic '{topic}': message {k} has {pos.shape[0]} unnamed position(s); "
+                f"robot '{chain.name}' has {len(want)} joints"
+            )
+    t, order = _times(src, topic, [r[0] for r in rows])
+    position, quaternion = joints_to_pose(t, q[order], chain, src)
     return make_trial(
-        t, data[:, 0:3], data[:, 3:7],
+        t, position, quaternion,
         name=name if name is not None else p.stem, source=src, truth=read_truth(p, src),
     )
