@@ -86,6 +86,22 @@ def test_convert_joint_csv_with_builtin_robot(tmp_path):
     assert np.abs(load_trial(out).position - pos).max() < 1e-12
 
 
+def test_convert_joint_state_bag(tmp_path, capsys):
+    from test_readers import write_joint_bag
+
+    from contactjax.kinematics import phantom
+
+    t = np.arange(40) / 50.0
+    q = 0.3 * np.cos(np.outer(t, np.arange(1, 7)))
+    write_joint_bag(tmp_path / "js", t, q, list(phantom().joint_names), ros1=False)
+    np.savez(tmp_path / "ref.npz", t=t, joints=q)
+    out = tmp_path / "js.npz"
+    assert cli.main(["convert", str(tmp_path / "js"), "--out", str(out), "--robot", "phantom"]) == 0
+    _assert_same(load_trial(out), load_trial(tmp_path / "ref.npz", robot="phantom"))
+    assert cli.main(["convert", str(tmp_path / "js"), "--out", str(out)]) == 2
+    assert "--robot" in _one_line_error(capsys)
+
+
 @pytest.mark.parametrize(
     "argv,expect",
     [
