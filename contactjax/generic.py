@@ -26,6 +26,7 @@ contiguous segment of the state gets its own copy (the paper's anticipated path)
 
 from __future__ import annotations
 
+import os
 import time
 from functools import partial
 
@@ -36,10 +37,12 @@ import numpy as np
 from . import hmm, task
 from .estimate import Poses, bucket_size, make_windows, pad_poses, prepare_poses
 from .io import Trial
-from .lm import condition_number, levenberg_marquardt
+from .lm import levenberg_marquardt
 from .results import Result
 from .segment import AnalysisError
 from .taskfile import TaskSpec
+
+_DEBUG = bool(os.environ.get("CONTACTJAX_DEBUG"))
 
 # Emission tables (mean, sd) of the dimensionless features, per (own state, other state, free).
 #: window feature log(RMS / noise): the own model fits at the noise level, others fit poorly
@@ -56,13 +59,15 @@ MIN_POOL_EXTRA = 8
 
 
 # --------------------------------------------------------------------------- parameter plumbing
+#
+# Every fit works on a model's full parameter vector with a traced boolean mask of the
+# free entries: held entries pass through ``stop_gradient`` (zero Jacobian columns, so
+# LM leaves them where they are), and one compiled program serves every pass,
+# whichever parameters the pooled fits have fixed so far.
 
 
-def _assemble(names_free, x, names_fixed, fixed_vals):
-    """dict name -> scalar from the free vector ``x`` and the fixed values."""
-    d = {n: x[i] for i, n in enumerate(names_free)}
-    d.update({n: fixed_vals[i] for i, n in enumerate(names_fixed)})
-    return d
+def _hold_params(x, free_mask):
+    return jnp.where(free_mask, x, jax.lax.stop_gradient(x))
 
 
 def _model_gaps(model, params, p, rot):
@@ -70,56 +75,76 @@ def _model_gaps(model, params, p, rot):
     return jax.vmap(lambda pp, rr: jnp.atleast_1d(model.gap(params, pp, rr)))(p, rot)
 
 
+def masked_condition_number(jac, free_mask):
+    """Condition number of the column-normalised Jacobian restricted to the free columns.
+
+    The normalised Gram matrix with held rows/columns replaced by the identity has the
+    free block's eigenvalues plus ones, which lie between them (unit diagonal), so its
+    extreme eigenvalues are the free block's. ``inf`` when rank deficient.
+    """
+    norms = jnp.linalg.norm(jac, axis=0)
+    bad_col = free_mask & ~(norms > 0)
+    js = jac / jnp.where(norms > 0, norms, 1.0)
+    g = js.T @ js
+    both = free_mask[:, None] & free_mask[None, :]
+    g = jnp.where(both, g, jnp.eye(g.shape[0], dtype=g.dtype))
+    ev = jnp.linalg.eigvalsh(g)
+    ok = (ev[0] > ev[-1] * 1e-24) & ~jnp.any(bad_col) & jnp.all(jnp.isfinite(ev)) & jnp.any(free_mask)
+    ok = ok & (jac.shape[0] >= jnp.sum(free_mask))
+    return jnp.where(ok, jnp.sqrt(ev[-1] / jnp.where(ok, ev[0], 1.0)), jnp.inf)
+
+
 # --------------------------------------------------------------------------- window fits
 
 
-def _window_start(model, fr, fx, x0, fixed_vals, p, rot, mask):
+def _window_start(model, x0, p, rot, mask, free_mask):
     """Start of one window's fit: ``x0``, with the model's optional data-driven guesses
     (``model.window_init(params, p, rot, mask) -> dict``) for its free parameters."""
     init = getattr(model, "window_init", None)
     if init is None:
         return x0
-    guess = init(_assemble(fr, x0, fx, fixed_vals), p, rot, mask)
+    guess = init(dict(zip(model.params, x0)), p, rot, mask)
     x = x0
-    for i, n in enumerate(fr):
+    for i, n in enumerate(model.params):
         if n in guess:
-            x = x.at[i].set(jnp.asarray(guess[n], x0.dtype))
+            x = x.at[i].set(jnp.where(free_mask[i], jnp.asarray(guess[n], x0.dtype), x0[i]))
     return x
+
+
+def _window_residuals(model):
+    def fun(x, args):
+        fm, pw, rw, mw = args
+        g = _model_gaps(model, dict(zip(model.params, _hold_params(x, fm))), pw, rw)
+        return jnp.where(mw[:, None], g, 0.0).reshape(-1)
+
+    return fun
 
 
 _WINDOW_CACHE: dict = {}
 
 
-def _window_fitter(models, free, fixed, max_iter):
-    """One jitted function fitting every model's free parameters to every window.
-
-    ``free[k]`` / ``fixed[k]``: names of model k's free / held parameters (static).
-    """
-    key = (tuple(id(m) for m in models), free, fixed, max_iter)
+def _window_fitter(models, max_iter):
+    """One jitted function fitting every model's free parameters to every window
+    (``vmap`` over windows, all models in the same ``jit``)."""
+    key = (tuple(id(m) for m in models), max_iter)
     if key in _WINDOW_CACHE:
         return _WINDOW_CACHE[key]
 
-    def one_model(model, fr, fx, x0, fixed_vals, p, rot, mask):
-        def fun(x, args):
-            fv, pw, rw, mw = args
-            g = _model_gaps(model, _assemble(fr, x, fx, fv), pw, rw)
-            return jnp.where(mw[:, None], g, 0.0).reshape(-1)
+    def one_model(model, x0, fm, p, rot, mask):
+        fun = _window_residuals(model)
 
         def fit(pw, rw, mw):
-            x0w = _window_start(model, fr, fx, x0, fixed_vals, pw, rw, mw)
-            res = levenberg_marquardt(fun, x0w, (fixed_vals, pw, rw, mw), max_iter=max_iter)
+            x0w = _window_start(model, x0, pw, rw, mw, fm)
+            res = levenberg_marquardt(fun, x0w, (fm, pw, rw, mw), max_iter=max_iter)
             m = jnp.sum(mw) * res.residuals.shape[0] / mw.shape[0]
-            rms = jnp.sqrt(2.0 * res.cost / jnp.maximum(m - x0.shape[0], 1.0))
-            return res.x, rms, res.cond, res.status
+            rms = jnp.sqrt(2.0 * res.cost / jnp.maximum(m - jnp.sum(fm), 1.0))
+            return res.x, rms, masked_condition_number(res.jac, fm)
 
         return jax.vmap(fit)(p, rot, mask)
 
     @jax.jit
-    def run(x0s, fixed_vals, p, rot, mask):
-        return [
-            one_model(m, fr, fx, x0, fv, p, rot, mask)
-            for m, fr, fx, x0, fv in zip(models, free, fixed, x0s, fixed_vals)
-        ]
+    def run(x0s, fms, p, rot, mask):
+        return [one_model(m, x0, fm, p, rot, mask) for m, x0, fm in zip(models, x0s, fms)]
 
     _WINDOW_CACHE[key] = run
     return run
@@ -130,26 +155,24 @@ _PROBE_CACHE: dict = {}
 N_PROBE = 48
 
 
-def _probe_fitter(models, free, fixed):
+def _probe_fitter(models):
     """Jitted condition numbers of every model's window Jacobian at its start (no fit)."""
-    key = (tuple(id(m) for m in models), free, fixed)
+    key = tuple(id(m) for m in models)
     if key in _PROBE_CACHE:
         return _PROBE_CACHE[key]
 
-    def one_model(model, fr, fx, x0, fixed_vals, p, rot, mask):
-        def fun(x, pw, rw, mw):
-            g = _model_gaps(model, _assemble(fr, x, fx, fixed_vals), pw, rw)
-            return jnp.where(mw[:, None], g, 0.0).reshape(-1)
+    def one_model(model, x0, fm, p, rot, mask):
+        fun = _window_residuals(model)
 
         def cond(pw, rw, mw):
-            x0w = _window_start(model, fr, fx, x0, fixed_vals, pw, rw, mw)
-            return condition_number(jax.jacfwd(fun)(x0w, pw, rw, mw))
+            x0w = _window_start(model, x0, pw, rw, mw, fm)
+            return masked_condition_number(jax.jacfwd(fun)(x0w, (fm, pw, rw, mw)), fm)
 
         return jax.vmap(cond)(p, rot, mask)
 
     @jax.jit
-    def run(x0s, fixed_vals, p, rot, mask):
-        return [one_model(m, fr, fx, x0, fv, p, rot, mask) for m, fr, fx, x0, fv in zip(models, free, fixed, x0s, fixed_vals)]
+    def run(x0s, fms, p, rot, mask):
+        return [one_model(m, x0, fm, p, rot, mask) for m, x0, fm in zip(models, x0s, fms)]
 
     _PROBE_CACHE[key] = run
     return run
@@ -166,31 +189,30 @@ def _sample_gaps(model, params, p, rot):
 _POOL_CACHE: dict = {}
 
 
-def _pool_fitter(models, free, fixed, per_seg, n_segs, max_iter=60):
-    """Jitted joint LM over the selected samples of several states.
+def _pool_fitter(models, names, per_seg, n_segs, max_iter=60):
+    """Jitted joint LM over the selected samples of every contact state.
 
-    ``free``: common parameter names fitted (shared by all models); ``fixed[k]``: held
-    names of model k; ``per_seg[k]``: model k's per-window names, one copy per
-    segment (``n_segs[k]`` segments). Residuals are each state's gaps over its
-    mask, divided by that state's scale.
+    ``names``: the task's common parameter names (the first entries of the vector,
+    free ones by a traced mask); ``per_seg[k]``: model k's per-window names, one copy
+    per segment (``n_segs[k]`` segments) after them. Residuals are each state's gaps
+    over its mask, divided by that state's scale.
     """
-    key = (tuple(id(m) for m in models), free, fixed, per_seg, n_segs, max_iter)
+    key = (tuple(id(m) for m in models), names, per_seg, n_segs, max_iter)
     if key in _POOL_CACHE:
         return _POOL_CACHE[key]
-    nf = len(free)
-    offs = np.cumsum([nf] + [len(pw) * s for pw, s in zip(per_seg, n_segs)])
+    offs = np.cumsum([len(names)] + [len(pw) * s for pw, s in zip(per_seg, n_segs)])
 
     def residuals(x, args):
-        fixed_vals, seg_ids, masks, scales, p, rot = args
+        fm, seg_ids, masks, scales, p, rot = args
+        x = _hold_params(x, fm)
+        base = {n: x[i] for i, n in enumerate(names)}
         out = []
         for k, m in enumerate(models):
-            base = {n: x[i] for i, n in enumerate(free)}
-            base.update({n: fixed_vals[k][i] for i, n in enumerate(fixed[k])})
             npw = len(per_seg[k])
             if npw:
                 seg_par = x[offs[k] : offs[k + 1]].reshape(n_segs[k], npw)
 
-                def g_one(pp, rr, sid, seg_par=seg_par, base=base, m=m, k=k):
+                def g_one(pp, rr, sid, seg_par=seg_par, m=m, k=k):
                     prm = dict(base)
                     prm.update({n: seg_par[sid, j] for j, n in enumerate(per_seg[k])})
                     return jnp.atleast_1d(m.gap(prm, pp, rr))
@@ -202,12 +224,12 @@ def _pool_fitter(models, free, fixed, per_seg, n_segs, max_iter=60):
         return jnp.concatenate(out)
 
     @jax.jit
-    def run(x0, fixed_vals, seg_ids, masks, scales, p, rot):
-        args = (fixed_vals, seg_ids, masks, scales, p, rot)
+    def run(x0, fm, seg_ids, masks, scales, p, rot):
+        args = (fm, seg_ids, masks, scales, p, rot)
         res = levenberg_marquardt(residuals, x0, args, max_iter=max_iter)
         ones = tuple(jnp.ones_like(mk) for mk in masks)
-        r_all = residuals(res.x, (fixed_vals, seg_ids, ones, jnp.ones_like(scales), p, rot))
-        return res, r_all
+        r_all = residuals(res.x, (fm, seg_ids, ones, jnp.ones_like(scales), p, rot))
+        return res, r_all, masked_condition_number(res.jac, fm)
 
     _POOL_CACHE[key] = (run, offs)
     return run, offs
@@ -252,8 +274,10 @@ class _Engine:
         self.values = {n: float(spec.init[n]) for n in spec.param_names}
         self.fixed: set[str] = set()
         self.fix_order: list[str] = []
+        self.skipped: list[str] = []
         self.contact = [k for k, s in enumerate(spec.states) if s.model is not None]
         self.scales = {k: np.nan for k in self.contact}
+        self.common = tuple(n for n in spec.param_names if not _is_per_window(spec, n))
 
     # ---- helpers
     def free_of(self, k):
@@ -269,40 +293,39 @@ class _Engine:
 
     # ---- window features
     def window_features(self, win, centres, sigma0):
+        """Fit every model's free parameters in every window (those whose probe
+        windows are all ill-conditioned at the start are skipped this pass)."""
         spec = self.spec
-        models, free, fixed, x0s, fvals = [], [], [], [], []
-        ks = [k for k in self.contact if self.free_of(k)]
-        for k in ks:
-            s = spec.states[k]
-            fr = self.free_of(k)
-            fx = tuple(n for n in s.params if n not in fr)
-            models.append(s.model)
-            free.append(fr)
-            fixed.append(fx)
-            x0s.append(jnp.asarray([self.values[n] for n in fr]))
-            fvals.append(jnp.asarray([self.values[n] for n in fx]))
+        models = tuple(spec.states[k].model for k in self.contact)
+        x0s = [jnp.asarray([self.values[n] for n in m.params]) for m in models]
+        fms = [np.array([n in self.free_of(k) for n in spec.states[k].params]) for k in self.contact]
         out = {}
-        if not ks:
+        if not any(fm.any() for fm in fms):
             return out
-        # probe: a model whose Jacobian at the start is ill-conditioned in every probe
-        # window cannot be identified from one window in this pass; skip its fits
         valid_c = np.flatnonzero(self.poses.valid[centres])
-        probe = valid_c[:: max(1, valid_c.size // N_PROBE)][:N_PROBE]
-        probe_cond = _probe_fitter(tuple(models), tuple(free), tuple(fixed))(
-            x0s, fvals, win.p[centres[probe]], win.rot[centres[probe]], win.mask[centres[probe]]
-        )
-        keep = [j for j, c in enumerate(probe_cond) if np.any(np.asarray(c) < spec.analysis.cond_max)]
-        self.skipped = [spec.states[ks[j]].name for j in range(len(ks)) if j not in keep]
-        if not keep:
+        probe = centres[valid_c[:: max(1, valid_c.size // N_PROBE)][:N_PROBE]]
+        probe = np.resize(probe, N_PROBE)  # fixed count: one compiled program
+        conds = _probe_fitter(models)(x0s, [jnp.asarray(f) for f in fms], win.p[probe], win.rot[probe], win.mask[probe])
+        self.skipped = []
+        for j, k in enumerate(self.contact):
+            if fms[j].any() and not np.any(np.asarray(conds[j]) < spec.analysis.cond_max):
+                self.skipped.append(spec.states[k].name)
+                fms[j] = np.zeros_like(fms[j])  # nothing to fit: LM stops at once
+        if not any(fm.any() for fm in fms):
             return out
-        ks, models, free, fixed, x0s, fvals = ([v[j] for j in keep] for v in (ks, models, free, fixed, x0s, fvals))
-        run = _window_fitter(tuple(models), tuple(free), tuple(fixed), spec.analysis.lm_iterations)
-        fits = run(x0s, fvals, win.p[centres], win.rot[centres], win.mask[centres])
-        for k, fr, (x, rms, cond, _status) in zip(ks, free, fits):
+        run = _window_fitter(models, spec.analysis.lm_iterations)
+        fits = run(x0s, [jnp.asarray(f) for f in fms], win.p[centres], win.rot[centres], win.mask[centres])
+        for j, (k, (x, rms, cond)) in enumerate(zip(self.contact, fits)):
+            if not fms[j].any():
+                continue
+            s = spec.states[k]
             x, rms, cond = np.asarray(x), np.asarray(rms), np.asarray(cond)
+            fr = tuple(n for n, f in zip(s.params, fms[j]) if f)
+            idx = [s.params.index(n) for n in fr]
+            x = x[:, idx]
             ok = np.isfinite(rms) & np.all(np.isfinite(x), axis=1) & (cond < spec.analysis.cond_max)
-            for j, n in enumerate(fr):
-                ok &= self.in_bounds(n, x[:, j])
+            for jj, n in enumerate(fr):
+                ok &= self.in_bounds(n, x[:, jj])
             out[k] = dict(theta=x, rms=rms, cond=cond, ok=ok, free=fr)
         return out
 
@@ -313,53 +336,72 @@ class _Engine:
 
     # ---- pooled estimation
     def pooled(self, ks, masks, free, rounds=3, kk=4.0):
-        """Joint robust LM of ``free`` common names (plus per-segment copies of the
-        per-window names) over the masked samples of states ``ks``.
-        **Returns:** (values dict of free names, LMResult, per-state scales, inlier masks, n_residuals)."""
+        """Joint robust LM of the common names ``free`` (plus per-segment copies of the
+        per-window names of states ``ks``) over the masked samples of states ``ks``.
+
+        **Returns:** ``(values of free names, LMResult, per-state scales, inlier masks,
+        residual count, condition number of the free columns)``.
+        """
         spec = self.spec
-        models = tuple(spec.states[k].model for k in ks)
-        per_seg = tuple(spec.states[k].per_window for k in ks)
-        fixed = tuple(tuple(n for n in spec.states[k].params if n not in free and n not in spec.states[k].per_window) for k in ks)
-        inl = [m.copy() for m in masks]
-        scales = np.array([self.scales[k] if np.isfinite(self.scales[k]) else self.sigma0 for k in ks])
-        x_free = np.array([self.values[n] for n in free])
-        res = None
-        seg_vals = None
+        contact = self.contact
+        models = tuple(spec.states[k].model for k in contact)
+        per_seg = tuple(spec.states[k].per_window for k in contact)
+        Np = self.p.shape[0]
+        full = {k: np.zeros(Np, bool) for k in contact}
+        for k, m in zip(ks, masks):
+            full[k] = m.copy()
+        inl = dict(full)
+        scales = np.array([self.scales[k] if np.isfinite(self.scales[k]) else self.sigma0 for k in contact])
+        x_common = np.array([self.values[n] for n in self.common])
+        fm_common = np.array([n in free for n in self.common])
+        res = cond = None
         for _ in range(rounds):
-            ids, nsegs = zip(*(_segment_ids(m) for m in inl))
-            run, offs = _pool_fitter(models, tuple(free), fixed, per_seg, tuple(nsegs))
-            seg_x = [np.tile([self.values[n] for n in pw], max(ns, 0)) for pw, ns in zip(per_seg, nsegs)]
-            x0 = np.concatenate([x_free, *seg_x]) if seg_x else x_free
-            fvals = tuple(jnp.asarray([self.values[n] for n in fx]) for fx in fixed)
-            res, r_all = run(
-                jnp.asarray(x0), fvals, tuple(jnp.asarray(i) for i in ids), tuple(jnp.asarray(m) for m in inl),
-                jnp.asarray(scales), self.p, self.rot,
+            ids, nsegs = [], []
+            for k in contact:
+                i, n = _segment_ids(inl[k]) if spec.states[k].per_window else (np.zeros(Np, int), 0)
+                ids.append(i)
+                nsegs.append(max(n, 1) if spec.states[k].per_window else 0)
+            run, offs = _pool_fitter(models, self.common, per_seg, tuple(nsegs))
+            seg_x = [np.tile([self.values[n] for n in pw], ns) for pw, ns in zip(per_seg, nsegs)]
+            fm_seg = [np.full(len(pw) * ns, k in ks) for k, pw, ns in zip(contact, per_seg, nsegs)]
+            x0 = np.concatenate([x_common, *seg_x])
+            fm = np.concatenate([fm_common, *fm_seg]).astype(bool)
+            res, r_all, cond = run(
+                jnp.asarray(x0), jnp.asarray(fm), tuple(jnp.asarray(i) for i in ids),
+                tuple(jnp.asarray(inl[k]) for k in contact), jnp.asarray(scales), self.p, self.rot,
             )
             x = np.asarray(res.x)
             if not np.all(np.isfinite(x)):
                 break
-            x_free = x[: len(free)]
-            seg_vals = (x, offs, nsegs)
+            x_common = x[: len(self.common)]
             r_all = np.asarray(r_all)
-            Np = self.p.shape[0]
-            pos, new = 0, []
-            for j, k in enumerate(ks):
-                rr = spec.states[k].model
-                m_r = int(getattr(rr, "residuals_per_sample", 1))
+            pos, changed = 0, False
+            for j, k in enumerate(contact):
+                m_r = int(getattr(spec.states[k].model, "residuals_per_sample", 1))
                 r = r_all[pos : pos + Np * m_r].reshape(Np, m_r)
                 pos += Np * m_r
+                if k not in ks:
+                    continue
                 r1 = r[:, 0] if m_r == 1 else np.linalg.norm(r, axis=1) / np.sqrt(m_r)
-                sel = masks[j]
-                s = _robust_scale(r1[sel]) if m_r == 1 else float(np.sqrt(np.median(r1[sel] ** 2)))
+                sel = full[k]
+                if m_r == 1:
+                    s = _robust_scale(r1[sel])
+                    dev = np.abs(r1 - np.median(r1[sel]))
+                else:
+                    s = float(np.sqrt(np.median(r1[sel] ** 2)))
+                    dev = r1
                 s = max(s, 1e-9)
-                keep = sel & (np.abs(r1 - (np.median(r1[sel]) if m_r == 1 else 0.0)) < kk * s)
+                keep = sel & (dev < kk * s)
                 scales[j] = s
-                new.append(keep if keep.sum() >= max(len(free) + 2, sel.sum() // 2) else inl[j])
-            if all(np.array_equal(a, b) for a, b in zip(new, inl)):
+                if keep.sum() >= max(len(free) + 2, sel.sum() // 2) and not np.array_equal(keep, inl[k]):
+                    inl[k] = keep
+                    changed = True
+            if not changed:
                 break
-            inl = new
-        n_res = int(sum(m.sum() * int(getattr(spec.states[k].model, "residuals_per_sample", 1)) for k, m in zip(ks, inl)))
-        return dict(zip(free, map(float, x_free))), res, scales, inl, n_res, seg_vals
+        n_res = int(sum(inl[k].sum() * int(getattr(spec.states[k].model, "residuals_per_sample", 1)) for k in ks))
+        vals = {n: float(v) for n, v in zip(self.common, x_common) if n in free}
+        sc = [float(scales[contact.index(k)]) for k in ks]
+        return vals, res, sc, [inl[k] for k in ks], n_res, float(cond) if cond is not None else np.inf
 
 
 def _decode(obs, obs_mask, means, sds, log_init, log_trans, state_of, length):
@@ -554,8 +596,10 @@ def analyze_task(trial: Trial, spec: TaskSpec) -> Result:
                             if n in free:
                                 eng.values[n] = float(np.median(f["theta"][in_state, j]))
                 saved = dict(eng.values)
-                vals, res, scales, inl, n_res, _ = eng.pooled([k], [sel], free)
-                if res is not None and eng.plausible(vals) and float(res.cond) < a.cond_max:
+                vals, res, scales, inl, n_res, cond = eng.pooled([k], [sel], free)
+                if _DEBUG:
+                    print(f"  pass {k_pass} pool {s.name}: {sel.sum()} samples, cond {cond:.3g}, {vals}")
+                if res is not None and eng.plausible(vals) and cond < a.cond_max:
                     eng.values.update(vals)
                     eng.scales[k] = float(scales[0]) * 1.0
                     eng.fixed.update(free)
@@ -611,7 +655,7 @@ def _joint_refine(eng, path, valid, erode):
     if not ks:
         return None
     free = tuple(dict.fromkeys(n for k in ks for n in eng.spec.states[k].common))
-    vals, res, scales, inl, n_res, segs = eng.pooled(ks, masks, free)
+    vals, res, scales, inl, n_res, cond = eng.pooled(ks, masks, free)
     if res is None or not eng.plausible(vals):
         return None
     eng.values.update(vals)
@@ -631,12 +675,13 @@ def _final(eng, path, valid, erode):
     if out is not None:
         ks, free, res, inl, n_res = out
         J = np.asarray(res.jac)
-        P = J.shape[1]
+        P = int(np.sum(np.linalg.norm(J, axis=0) > 0))
         s2 = 2.0 * float(res.cost) / max(n_res - P, 1)
+        # residuals are scaled per state: the scales come back through s2 ~ 1
         cov = s2 * np.linalg.pinv(J.T @ J)
         std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-        for i, n in enumerate(free):
-            unc[n] = float(std[i])
+        for n in free:
+            unc[n] = float(std[eng.common.index(n)])
         determined |= set(free)
         used = {spec.states[k].name: int(m.sum()) for k, m in zip(ks, inl)}
     for n in spec.param_names:

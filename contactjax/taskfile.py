@@ -189,7 +189,8 @@ class TaskSpec:
         K = self.n_states
         if self.preset == "rigid" or K == 1:
             return np.eye(K)[0]
-        return np.concatenate([[0.7], np.full(K - 1, 0.3 / (K - 1))])
+        # rounded to 15 digits so four states give task.initial_probabilities' exact 0.1
+        return np.concatenate([[0.7], np.full(K - 1, float(f"{0.3 / (K - 1):.15g}"))])
 
     def analysis_config(self):
         """:class:`contactjax.segment.AnalysisConfig` with this file's settings (built-in engine)."""

@@ -30,7 +30,7 @@ from contactjax.geometry import tangent_basis
 from contactjax.tasks.models import PlaneChart
 
 #: rim samples for the coarse search of the closest rim point
-N_RIM = 12
+N_RIM = 24
 
 
 class SideOnRim(PlaneChart):
@@ -83,6 +83,10 @@ class SideOnRim(PlaneChart):
         phi = jax.lax.stop_gradient(phi)
         d = dist2(phi, c, Rh, e1, e2, L)
         return jnp.sqrt(jnp.where(d > 1e-30, d, 1e-30)) - R
+
+    def derived(self, params):
+        """Extra result properties: the hole centre (3,) m."""
+        return {"hole_center": self.hole_centre(params)}
 
     def window_init(self, params, p, rot, mask):
         """Window start for the hole: leaning on the rim, the peg's bottom centre hangs
