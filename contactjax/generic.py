@@ -66,6 +66,12 @@ MIN_POOL_EXTRA = 8
 # whichever parameters the pooled fits have fixed so far.
 
 
+def _mkey(model):
+    """Cache key of a model: its class and attributes, so reloading a task file reuses
+    the compiled programs (a new instance with the same options fits the same way)."""
+    return (type(model), tuple(sorted((k, repr(v)) for k, v in vars(model).items())))
+
+
 def _hold_params(x, free_mask):
     return jnp.where(free_mask, x, jax.lax.stop_gradient(x))
 
@@ -126,7 +132,7 @@ _WINDOW_CACHE: dict = {}
 def _window_fitter(models, max_iter):
     """One jitted function fitting every model's free parameters to every window
     (``vmap`` over windows, all models in the same ``jit``)."""
-    key = (tuple(id(m) for m in models), max_iter)
+    key = (tuple(_mkey(m) for m in models), max_iter)
     if key in _WINDOW_CACHE:
         return _WINDOW_CACHE[key]
 
@@ -157,7 +163,7 @@ N_PROBE = 48
 
 def _probe_fitter(models):
     """Jitted condition numbers of every model's window Jacobian at its start (no fit)."""
-    key = tuple(id(m) for m in models)
+    key = tuple(_mkey(m) for m in models)
     if key in _PROBE_CACHE:
         return _PROBE_CACHE[key]
 
@@ -197,7 +203,7 @@ def _pool_fitter(models, names, per_seg, n_segs, max_iter=60):
     per segment (``n_segs[k]`` segments) after them. Residuals are each state's gaps
     over its mask, divided by that state's scale.
     """
-    key = (tuple(id(m) for m in models), names, per_seg, n_segs, max_iter)
+    key = (tuple(_mkey(m) for m in models), names, per_seg, n_segs, max_iter)
     if key in _POOL_CACHE:
         return _POOL_CACHE[key]
     offs = np.cumsum([len(names)] + [len(pw) * s for pw, s in zip(per_seg, n_segs)])
