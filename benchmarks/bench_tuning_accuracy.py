@@ -44,20 +44,22 @@ def test_trials(n: int, seed: int, rate: float | None):
 
 
 def analyse_all(trials, label, hmm=None, cache=None):
-    """Analyse every trial; with ``cache`` (a path) the results are stored there and reused
-    (a pickle of this script's own results: a benchmark scratch file, never user input)."""
-    if cache is not None and Path(cache).exists():
-        with open(cache, "rb") as fh:
-            print(f"  {label}: reusing {cache}")
-            return pickle.load(fh)
+    """Analyse every trial. With ``cache`` (a folder) each default-HMM result is stored
+    there as it completes and reused by a later run (a pickle of this script's own
+    results: a benchmark scratch file, never user input)."""
     results = []
     t0 = time.perf_counter()
     for i, tr in enumerate(trials):
+        path = None if cache is None else Path(cache) / f"{label.replace(' ', '_')}_{tr.name}.pkl"
+        if path is not None and path.exists():
+            with open(path, "rb") as fh:
+                results.append(pickle.load(fh))
+            continue
         results.append(segment.analyze(tr, hmm=hmm))
+        if path is not None:
+            with open(path, "wb") as fh:
+                pickle.dump(results[-1], fh)
         print(f"  {label}: {i + 1}/{len(trials)} ({time.perf_counter() - t0:.0f} s)", flush=True)
-    if cache is not None:
-        with open(cache, "wb") as fh:
-            pickle.dump(results, fh)
     return results
 
 
@@ -77,6 +79,15 @@ def redecode_accuracy(model, trials, results):
     return np.array(acc)
 
 
+def print_table(rows):
+    print("\nframe accuracy (median / mean / min over trials, %)")
+    print(f"{'model':<20} {'test: full re-analysis':>26} {'test: re-decode':>26} {'train: re-decode':>26}")
+    fmt = lambda s: f"{100 * s['median']:6.2f} / {100 * s['mean']:6.2f} / {100 * s['min']:6.2f}" if s else "-"
+    for name, row in rows.items():
+        print(f"{name:<20} {fmt(row.get('full_test')):>26} {fmt(row['redecode_test']):>26} "
+              f"{fmt(row['redecode_train']):>26}", flush=True)
+
+
 def summary(acc):
     return {"median": float(np.median(acc)), "mean": float(np.mean(acc)), "min": float(np.min(acc))}
 
@@ -90,11 +101,16 @@ def main(argv=None):
     ap.add_argument("--rate", type=float, default=50.0, help="sampling rate (Hz); 0 = random 25..1000 Hz")
     ap.add_argument("--epochs", type=int, default=100)
     ap.add_argument("--lr", type=float, default=0.05)
-    ap.add_argument("--full", default="default,marginal,conditional,semi",
+    ap.add_argument("--full", default="conditional,marginal,semi",
                     help="models re-analysed end to end (comma list; others only re-decoded)")
     ap.add_argument("--out", default="tuning_accuracy.json")
     ap.add_argument("--cache", default=None, help="folder to keep the default analyses in (reused when present)")
     args = ap.parse_args(argv)
+    # reuse compiled programs across runs (the CLI does the same)
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(Path.home() / ".cache" / "contactjax" / "jax"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     rate = None if args.rate == 0 else args.rate
     t_start = time.perf_counter()
 
@@ -102,13 +118,12 @@ def main(argv=None):
     test = test_trials(args.n_test, args.test_seed, rate)
     print(f"train {len(train)} trials, test {len(test)} trials (high noise, unexpected sequences)")
 
-    cache = {}
+    cache = None
     if args.cache:
-        Path(args.cache).mkdir(parents=True, exist_ok=True)
-        tag = f"{args.n_train}_{args.n_test}_{args.seed}_{args.test_seed}_{args.rate:g}"
-        cache = {k: Path(args.cache) / f"default_{k}_{tag}.pkl" for k in ("train", "test")}
-    res_train = analyse_all(train, "default train", cache=cache.get("train"))
-    res_test = analyse_all(test, "default test", cache=cache.get("test"))
+        cache = Path(args.cache) / f"s{args.seed}_t{args.test_seed}_r{args.rate:g}"
+        cache.mkdir(parents=True, exist_ok=True)
+    res_train = analyse_all(train, "default train", cache=cache)
+    res_test = analyse_all(test, "default test", cache=cache)
     data_train = tune.features_from_results(train, res_train)
     acc_default_train = accuracies(train, res_train)
     acc_default = accuracies(test, res_test)
@@ -141,28 +156,24 @@ def main(argv=None):
 
     rows = {}
     for name, model in models.items():
-        rd_test = redecode_accuracy(model, test, res_test)
-        rd_train = redecode_accuracy(model, train, res_train)
-        row = {"redecode_test": summary(rd_test), "redecode_train": summary(rd_train)}
-        if name == "default":
-            row["full_test"] = summary(acc_default)
-            row["full_test_per_trial"] = acc_default.tolist()
-        elif name in args.full.split(","):
-            res = analyse_all(test, f"{name} test", hmm=model)
-            acc = accuracies(test, res)
-            row["full_test"] = summary(acc)
-            row["full_test_per_trial"] = acc.tolist()
-        rows[name] = row
+        rows[name] = {"redecode_test": summary(redecode_accuracy(model, test, res_test)),
+                      "redecode_train": summary(redecode_accuracy(model, train, res_train))}
         hmm_model.save_hmm(Path(args.out).with_suffix("").as_posix() + f".{name}.hmm.json", model)
+    rows["default"]["full_test"] = summary(acc_default)
+    rows["default"]["full_test_per_trial"] = acc_default.tolist()
     report["accuracy"] = rows
     report["default_train"] = summary(acc_default_train)
+    print_table(rows)
+    write_json_atomic(args.out, report)
+    for name in [n for n in args.full.split(",") if n in models and n != "default"]:
+        res = analyse_all(test, f"{name} test", hmm=models[name])
+        acc = accuracies(test, res)
+        rows[name]["full_test"] = summary(acc)
+        rows[name]["full_test_per_trial"] = acc.tolist()
+        report["total_s"] = time.perf_counter() - t_start
+        write_json_atomic(args.out, report)  # keep what is done if the run is cut short
     report["total_s"] = time.perf_counter() - t_start
-
-    print("\nframe accuracy on the test set (median / mean / min over trials)")
-    print(f"{'model':<20} {'full re-analysis':>26} {'re-decode test':>26} {'re-decode train':>26}")
-    fmt = lambda s: f"{100 * s['median']:6.2f} / {100 * s['mean']:6.2f} / {100 * s['min']:6.2f}" if s else " " * 26
-    for name, row in rows.items():
-        print(f"{name:<20} {fmt(row.get('full_test')):>26} {fmt(row['redecode_test']):>26} {fmt(row['redecode_train']):>26}")
+    print_table(rows)
     print(f"total {report['total_s']:.0f} s")
     write_json_atomic(args.out, report)
     print(f"wrote {args.out}")

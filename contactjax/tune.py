@@ -490,32 +490,38 @@ def baum_welch_em(
     lens = np.asarray(data.lengths, float)
     dt_em = float(np.sum(np.asarray(data.dt) * lens) / np.sum(lens))
     model = rereference(model, dt_em)
-    allowed = model.allowed_mask
-    init_ok = np.asarray(model.init_allowed, bool)
     history = []
-    tiny = 1e-300
     for i in range(int(n_iter)):
-        ll, c0, cA, post, s1, s2 = (np.asarray(v) for v in _em_estep(model, data))
+        ll, *stats = (np.asarray(v) for v in _em_estep(model, data))
         history.append(float(ll))
-        start = np.where(init_ok, c0, 0.0)
-        start = start / start.sum()
-        A = np.where(allowed, cA, 0.0)
-        A = A / A.sum(axis=1, keepdims=True)
-        denom = np.maximum(post, 1e-300)[:, None]
-        mu = s1 / denom
-        var = (s2 - 2 * mu * s1 + mu**2 * post[:, None]) / denom
-        var = np.maximum(var, min_var)
-        model = TaskHMM(
-            init_logits=jnp.asarray(np.where(init_ok, np.log(np.maximum(start, tiny)), 0.0)),
-            trans_logits=jnp.asarray(np.where(allowed, np.log(np.maximum(A, tiny)), 0.0)),
-            means=jnp.asarray(mu),
-            log_scales=jnp.asarray(0.5 * np.log(var)),
-            log_gap_scale=model.log_gap_scale,
-            dt_ref=model.dt_ref,
-            min_duration=model.min_duration,
-            allowed=model.allowed,
-            init_allowed=model.init_allowed,
-        )
+        model = _em_mstep(model, *stats, min_var=min_var)
         if callback is not None:
             callback(i, history[-1], model)
     return model, history
+
+
+def _em_mstep(model: TaskHMM, c0, cA, post, s1, s2, min_var: float = 1e-6) -> TaskHMM:
+    """M-step from pooled statistics: start counts (K,), transition counts (K, K), state
+    occupancies (K,), first and second moments (K, D). Structural zeros stay zeros."""
+    allowed = model.allowed_mask
+    init_ok = np.asarray(model.init_allowed, bool)
+    tiny = 1e-300
+    start = np.where(init_ok, c0, 0.0)
+    start = start / start.sum()
+    A = np.where(allowed, cA, 0.0)
+    A = A / A.sum(axis=1, keepdims=True)
+    denom = np.maximum(post, tiny)[:, None]
+    mu = s1 / denom
+    var = (s2 - 2 * mu * s1 + mu**2 * post[:, None]) / denom
+    var = np.maximum(var, min_var)
+    return TaskHMM(
+        init_logits=jnp.asarray(np.where(init_ok, np.log(np.maximum(start, tiny)), 0.0)),
+        trans_logits=jnp.asarray(np.where(allowed, np.log(np.maximum(A, tiny)), 0.0)),
+        means=jnp.asarray(mu),
+        log_scales=jnp.asarray(0.5 * np.log(var)),
+        log_gap_scale=model.log_gap_scale,
+        dt_ref=model.dt_ref,
+        min_duration=model.min_duration,
+        allowed=model.allowed,
+        init_allowed=model.init_allowed,
+    )
