@@ -566,6 +566,10 @@ def parse_task(doc: dict, src: str = "<task>", base_dir: Path | None = None) -> 
             raise TaskFileError(_msg(src, "hmm.matrix" if matrix is not None else "hmm.initial", "the peg_in_hole engine builds its HMM from preset and mean_duration; use engine = 'generic' for an explicit matrix"))
         if settings.stride_s != 0:
             raise TaskFileError(_msg(src, "analysis.stride_s", "the peg_in_hole engine centres a window on every analysis sample (stride_s = 0)"))
+        if not np.allclose(mean_duration, mean_duration[0]):
+            raise TaskFileError(_msg(src, "hmm.mean_duration", "the peg_in_hole engine takes one mean duration for all states"))
+        if likely_share != 0.7:
+            raise TaskFileError(_msg(src, "hmm.likely_share", "the peg_in_hole engine's flexible preset uses 0.7; use engine = 'generic' for another share"))
         expect = np.ones((4, 4), bool)
         expect[1, 3] = False
         if not np.array_equal(allowed, expect) or list(likely_next) != [1, 2, 3, 0]:

@@ -189,7 +189,7 @@ def test_side_gap_matches_brute_force_and_the_simulator():
     from contactjax.geometry import quat_to_rotmat
 
     rot = np.asarray(quat_to_rotmat(jnp.asarray(tr.quaternion)))
-    gaps = np.asarray(jax.vmap(lambda p, r: m.gap(prm, p, r))(jnp.asarray(tr.position), jnp.asarray(rot)))
+    gaps = np.asarray(jax.jit(jax.vmap(lambda p, r: m.gap(prm, p, r)))(jnp.asarray(tr.position), jnp.asarray(rot)))
     # the simulator puts the peg's side exactly on the rim in state 3, and off it elsewhere
     np.testing.assert_allclose(gaps[tr.state == 3], 0.0, atol=1e-9)
     rng = np.random.default_rng(0)
@@ -198,9 +198,9 @@ def test_side_gap_matches_brute_force_and_the_simulator():
         assert gaps[k] == pytest.approx(_brute_side_gap(prm, tr.position[k], rot[k]), abs=2e-8)
     # the gap's gradient (envelope theorem) matches central finite differences
     k = int(np.flatnonzero(tr.state == 3)[10])
-    f = lambda x: m.gap(dict(zip(m.params, x)), jnp.asarray(tr.position[k]), jnp.asarray(rot[k]))
+    f = jax.jit(lambda x: m.gap(dict(zip(m.params, x)), jnp.asarray(tr.position[k]), jnp.asarray(rot[k])))
     x0 = jnp.asarray([float(prm[n]) for n in m.params])
-    g = np.asarray(jax.grad(f)(x0))
+    g = np.asarray(jax.jit(jax.grad(f))(x0))
     for i in range(len(m.params)):
         h = 1e-7
         e = np.zeros(len(m.params))

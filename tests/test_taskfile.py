@@ -162,6 +162,8 @@ BAD = [
     ("matrix without matrix_dt", _set(["hmm", "matrix"], [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]], True), "hmm.matrix_dt", "needs matrix_dt"),
     ("window too short for a model", _set(["analysis", "window_s"], 0.05), "analysis.window_s", "too few to fit the 5 parameters of state 'face'"),
     ("built-in engine with other states", _set(["states", 3, "model"], "builtin:face"), "task.engine", "peg_in_hole engine runs exactly"),
+    ("built-in engine with per-state durations", _set(["hmm", "mean_duration"], [1.0, 2.0, 2.0, 2.0]), "hmm.mean_duration", "one mean duration"),
+    ("built-in engine with another share", _set(["hmm", "likely_share"], 0.5), "hmm.likely_share", "uses 0.7"),
     ("built-in engine with a stride", _set(["analysis", "stride_s"], 0.1), "analysis.stride_s", "every analysis sample"),
 ]
 
