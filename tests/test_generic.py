@@ -223,3 +223,17 @@ def test_masked_condition_number_matches_numpy_on_free_columns():
     Jz[:, 2] = 0.0
     assert np.isinf(float(masked_condition_number(jnp.asarray(Jz), jnp.ones(6, bool))))
     assert np.isfinite(float(masked_condition_number(jnp.asarray(Jz), jnp.asarray([1, 1, 0, 1, 1, 1], bool))))
+
+
+def test_too_short_trials_and_windows_are_refused_at_the_boundary(tmp_path):
+    from contactjax.segment import AnalysisError
+
+    spec = load_task(EXAMPLES / "side_contact.toml")
+    tr = side_contact.simulate_side_trial(0)
+    short = make_trial(tr.t[:30], tr.position[:30], tr.quaternion[:30], name="short", source="short.npz")
+    with pytest.raises(AnalysisError, match="short.npz: trial lasts .* shorter than one 0.5 s window"):
+        analyze_task(short, spec)
+    # at 8 Hz a 0.5 s window holds 5 samples: too few for the 8 side-model parameters
+    slow = make_trial(tr.t[::12], tr.position[::12], tr.quaternion[::12], name="slow", source="slow.npz")
+    with pytest.raises(AnalysisError, match=r"side_contact.toml: key 'analysis.window_s': .* holds 5 samples of slow.npz"):
+        analyze_task(slow, spec)
