@@ -87,11 +87,32 @@ def cmd_analyze(args) -> int:
     except ValueError as e:
         _say(f"error: {e}")
         return 2
+    task_spec = None
+    if getattr(args, "task", None):
+        # a task file's settings replace --preset/--window; user-defined models run
+        # through the generic engine, the built-in task through segment.analyze
+        from .taskfile import TaskFileError, load_task
+
+        try:
+            task_spec = load_task(args.task)
+        except TaskFileError as e:
+            _say(f"error: {e}")
+            return 2
+        if task_spec.engine == "peg_in_hole":
+            cfg = task_spec.analysis_config()
+        elif hmm is not None:
+            _say(f"error: --hmm tunes the built-in peg-in-hole HMM; {args.task} uses the generic engine")
+            return 2
     failures = 0
     for path in _progress(paths, len(paths), "analyze"):
         try:
             trial = load_from_args(path, args)
-            res = analyze(trial, cfg, hmm=hmm)
+            if task_spec is not None and task_spec.engine == "generic":
+                from .generic import analyze_task
+
+                res = analyze_task(trial, task_spec)
+            else:
+                res = analyze(trial, cfg, hmm=hmm)
         except (TrialError, AnalysisError) as e:
             print(f"error: {e}", file=sys.stderr)
             failures += 1
@@ -297,6 +318,10 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--preset", default="flexible", choices=["flexible", "rigid"])
     a.add_argument("--window", type=float, default=0.5, help="window length (s)")
     a.add_argument("--hmm", default=None, help="decode the final passes with this tuned HMM (JSON from `contactjax tune`)")
+    a.add_argument(
+        "--task", default=None,
+        help="task file (TOML, see docs/tasks.md): states, contact models, HMM, windows; replaces --preset/--window",
+    )
     add_input_options(a)
     a.set_defaults(func=cmd_analyze)
 
