@@ -37,7 +37,7 @@ from .estimate import (
     sliding_min,
 )
 from .geometry import normal_from_angles, safe_sqrt, tangent_basis
-from .io import Trial
+from .io import Trial, check_trial
 from .lm import levenberg_marquardt
 from .results import Result
 
@@ -70,6 +70,9 @@ class AnalysisConfig:
     rh_ratio: float = 0.97
     lm_iterations: int = 30
 
+    def __post_init__(self):
+        _check_config(self)
+
 
 _DEBUG = bool(os.environ.get("CONTACTJAX_DEBUG"))
 
@@ -79,7 +82,38 @@ MIN_WINDOW_SAMPLES = 21
 
 
 class AnalysisError(ValueError):
-    """The trial cannot be analysed (e.g. too short for one window)."""
+    """The trial cannot be analysed (e.g. too short for one window), or the
+    :class:`AnalysisConfig` is impossible (the message names the setting)."""
+
+
+def _check_config(cfg) -> None:
+    """Raise :class:`AnalysisError` naming the first impossible setting of ``cfg``."""
+
+    def bad(key, problem):
+        raise AnalysisError(f"AnalysisConfig: key '{key}': {getattr(cfg, key)!r} {problem}")
+
+    for key in ("window_s", "max_rate", "cond_max", "mean_duration", "rh_ratio"):
+        v = getattr(cfg, key)
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+            bad(key, "is not a number")
+        if not (np.isfinite(v) and v > 0):
+            bad(key, "must be a positive finite number")
+    for key in ("min_duration", "pool_margin_s"):
+        v = getattr(cfg, key)
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (np.isfinite(v) and v >= 0):
+            bad(key, "must be a finite number >= 0")
+    if cfg.min_duration >= cfg.mean_duration:
+        bad("min_duration", f"must be shorter than mean_duration ({cfg.mean_duration!r} s)")
+    if not cfg.rh_ratio < 1:
+        bad("rh_ratio", "must be below 1 (peg radius / hole radius)")
+    if not cfg.cond_max > 1:
+        bad("cond_max", "must exceed 1 (condition numbers are >= 1)")
+    if cfg.preset not in ("flexible", "rigid"):
+        bad("preset", "is not a transition preset (use 'flexible' or 'rigid')")
+    for key, lo in (("max_passes", 2), ("lm_iterations", 1)):
+        v = getattr(cfg, key)
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+            bad(key, f"must be an integer >= {lo}")
 
 
 # --------------------------------------------------------------------------- per-sample features
@@ -105,7 +139,8 @@ def _decode(obs, obs_mask, table, log_init, log_trans, length=None, state_of=Non
     le = hmm.gaussian_log_emissions(jnp.asarray(obs), jnp.asarray(obs_mask), em.means, em.log_scales)
     if state_of is not None:
         le = le[:, jnp.asarray(state_of)]
-    mask = jnp.asarray(obs_mask.any(axis=1))
+    # a sample no state can explain (or a NaN score) is a missing observation, not a dead end
+    mask = hmm.observable_mask(le, jnp.asarray(obs_mask.any(axis=1)))
     path, _ = _viterbi(jnp.asarray(log_init), jnp.asarray(log_trans), le, mask, length)
     path = np.asarray(path)
     return path if state_of is None else np.asarray(state_of)[path]
@@ -398,21 +433,27 @@ def properties_from_fit(theta, res, n0, scales_used_counts):
 # --------------------------------------------------------------------------- pipeline
 
 
-def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Result:
+def analyze(trial: Trial, config: AnalysisConfig | None = None) -> Result:
     """Segment one trial into contact states and estimate the contact geometry.
 
     **Arguments:**
     - `trial`: a validated :class:`~contactjax.io.Trial` (poses in SI units).
     - `config`: :class:`AnalysisConfig`; defaults are the flexible HMM-2f preset.
-    - `hmm`: optional :class:`~contactjax.hmm_model.TaskHMM` (e.g. tuned by
-      :mod:`contactjax.tune`); passes >= 3 then decode with its observation transform
-      and matrices for the trial's time step instead of the hand-set ``PASS3_EMISSIONS``.
 
     **Returns:** a :class:`~contactjax.results.Result` with ``states`` (T,) in 1..4
     per original sample, ``properties`` (m, unit vectors), ``uncertainties``
     (1-sigma) and per-pass segmentations and residual traces in ``diagnostics``.
     """
+    if not isinstance(trial, Trial):
+        raise TypeError(
+            f"analyze: expected a contactjax Trial (from load_trial or make_trial), got "
+            f"{type(trial).__name__}"
+        )
+    if config is not None and not isinstance(config, AnalysisConfig):
+        raise TypeError(f"analyze: config must be an AnalysisConfig, got {type(config).__name__}")
     cfg = config or AnalysisConfig()
+    # a Trial built directly (not by make_trial/load_trial) is validated here
+    trial = check_trial(trial)
     t0 = time.perf_counter()
     poses0 = prepare_poses(trial, cfg.max_rate)
     N = poses0.t.shape[0]
@@ -426,8 +467,9 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
     valid = poses.valid
     if N < 2 * half + 1:
         raise AnalysisError(
-            f"{trial.source or trial.name}: trial lasts {trial.duration:.3g} s, shorter than one "
-            f"{cfg.window_s:g} s window"
+            f"{trial.source or trial.name}: trial too short: it lasts {trial.duration:.3g} s "
+            f"({N} analysis samples), one {2 * half * dt:.3g} s window needs {2 * half + 1} "
+            f"samples (window_s = {cfg.window_s:g} s, at least {MIN_WINDOW_SAMPLES} samples)"
         )
     win = make_windows(poses, window_s)
     timings = {}
@@ -520,13 +562,8 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
             break
         g2, g3, tl = (np.asarray(v) for v in _sample_features(
             P_, R_, geom.n, geom.d, geom.R, geom.L, jnp.asarray(c), jnp.asarray(theta[7])))
-        if hmm is None:
-            obs = np.stack([np.arcsinh(g2 / (4 * sigma)), np.arcsinh(g3 / (4 * sigma)), _tilt_feature(tl)], axis=1)
-            new_path = _decode(obs, np.ones_like(obs, bool), task.PASS3_EMISSIONS, li, lt, N, state_of)
-        else:
-            from .hmm_model import decode as _decode_tuned
-
-            new_path = _decode_tuned(hmm, g2, g3, tl, sigma, dt, N)
+        obs = np.stack([np.arcsinh(g2 / (4 * sigma)), np.arcsinh(g3 / (4 * sigma)), _tilt_feature(tl)], axis=1)
+        new_path = _decode(obs, np.ones_like(obs, bool), task.PASS3_EMISSIONS, li, lt, N, state_of)
         passes[f"hmm{k}"] = new_path + 1
         if np.array_equal(new_path, path):
             converged = True
