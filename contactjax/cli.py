@@ -1,4 +1,4 @@
-"""Command-line interface: ``contactjax demo | simulate | analyze``."""
+"""Command-line interface: ``contactjax demo | simulate | analyze | convert``."""
 
 from __future__ import annotations
 
@@ -13,7 +13,9 @@ def _expand(inputs: list[str]) -> list[Path]:
     out: list[Path] = []
     for item in inputs:
         p = Path(item)
-        if p.is_dir():
+        if p.is_dir() and (p / "metadata.yaml").is_file():
+            out.append(p)  # a ROS 2 bag directory is one trial
+        elif p.is_dir():
             out.extend(sorted(p.glob("*.npz")))
         elif any(ch in item for ch in "*?["):
             out.extend(Path(x) for x in sorted(glob.glob(item)))
@@ -55,8 +57,32 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def cmd_convert(args) -> int:
+    """Read any supported input and write it as an NPZ trial (+ truth JSON when present)."""
+    from .io import TrialError, save_trial
+    from .readers import load_from_args
+
+    out = Path(args.out)
+    if out.suffix.lower() != ".npz":
+        print(f"error: --out {out}: must end in .npz", file=sys.stderr)
+        return 2
+    try:
+        trial = load_from_args(args.input, args)
+        save_trial(out, trial)
+    except TrialError as e:
+        print("error: " + " ".join(str(e).split()), file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f"error: --out {out}: cannot write ({e.strerror or e})", file=sys.stderr)
+        return 2
+    labels = "with state labels" if trial.state is not None else "no state labels"
+    print(f"wrote {out} ({trial.n_samples} samples, {trial.duration:.4g} s at {trial.rate:.4g} Hz, {labels})")
+    return 0
+
+
 def cmd_analyze(args) -> int:
-    from .io import TrialError, load_trial
+    from .io import TrialError
+    from .readers import load_from_args
     from .metrics import frame_accuracy
     from .segment import AnalysisConfig, AnalysisError, analyze
 
@@ -71,11 +97,37 @@ def cmd_analyze(args) -> int:
     except (ValueError, OSError) as e:
         _error(f"error: {e}" if isinstance(e, ValueError) else f"error: --out {out}: {e.strerror or e}")
         return 2
+    try:
+        hmm = _load_hmm_arg(args.hmm)
+    except ValueError as e:
+        _say(f"error: {e}")
+        return 2
+    task_spec = None
+    if getattr(args, "task", None):
+        # a task file's settings replace --preset/--window; user-defined models run
+        # through the generic engine, the built-in task through segment.analyze
+        from .taskfile import TaskFileError, load_task
+
+        try:
+            task_spec = load_task(args.task)
+        except TaskFileError as e:
+            _say(f"error: {e}")
+            return 2
+        if task_spec.engine == "peg_in_hole":
+            cfg = task_spec.analysis_config()
+        elif hmm is not None:
+            _say(f"error: --hmm tunes the built-in peg-in-hole HMM; {args.task} uses the generic engine")
+            return 2
     failures = 0
     for path in _progress(paths, len(paths), "analyze"):
         try:
-            trial = load_trial(path)
-            res = analyze(trial, cfg)
+            trial = load_from_args(path, args)
+            if task_spec is not None and task_spec.engine == "generic":
+                from .generic import analyze_task
+
+                res = analyze_task(trial, task_spec)
+            else:
+                res = analyze(trial, cfg, hmm=hmm)
         except (TrialError, AnalysisError) as e:
             _error(f"error: {e}")
             failures += 1
@@ -107,6 +159,147 @@ def _runs(states):
     return segments(states)
 
 
+def _say(msg) -> None:
+    """One line on stderr, on its own line even under a progress bar."""
+    line = " ".join(str(msg).split())
+    try:
+        from tqdm import tqdm
+
+        tqdm.write(line, file=sys.stderr)
+    except ImportError:  # pragma: no cover - tqdm is a dependency
+        print(line, file=sys.stderr)
+
+
+def _load_hmm_arg(path):
+    """The ``--hmm FILE`` model, or None; raises ValueError with the file's problem."""
+    if not path:
+        return None
+    from .hmm_model import load_hmm
+
+    return load_hmm(path)
+
+
+def cmd_tune(args) -> int:
+    """Analyse trials with the default HMM, tune the final-pass HMM on them, write JSON + PNG."""
+    import warnings
+
+    from . import hmm_model, tune
+    from .io import TrialError
+    from .readers import load_from_args
+    from .segment import AnalysisConfig, AnalysisError, analyze
+
+    out = Path(args.out)
+    if out.suffix.lower() != ".json":
+        _say(f"error: --out {out}: must end in .json")
+        return 2
+    if args.epochs < 1:
+        _say(f"error: --epochs {args.epochs}: must be >= 1")
+        return 2
+    if not args.lr > 0:
+        _say(f"error: --lr {args.lr}: must be > 0")
+        return 2
+    paths = _expand(args.trials)
+    if not paths:
+        _say("contactjax tune: no trial files matched")
+        return 2
+    try:
+        cfg = AnalysisConfig(preset=args.preset)
+        start = _load_hmm_arg(args.start) or hmm_model.default_hmm(args.preset, cfg.mean_duration, cfg.min_duration)
+    except ValueError as e:
+        _say(f"error: {e}")
+        return 2
+    trials, results, failures = [], [], 0
+    for path in _progress(paths, len(paths), "analyze"):
+        try:
+            trial = load_from_args(path, args)
+            res = analyze(trial, cfg)
+        except (TrialError, AnalysisError) as e:
+            _say(f"error: {e}")
+            failures += 1
+            continue
+        except Exception as e:  # noqa: BLE001 - one trial's failure must not stop the others
+            _say(f"error: {path}: analysis failed: {type(e).__name__}: {e}")
+            failures += 1
+            continue
+        trials.append(trial)
+        results.append(res)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            data = tune.features_from_results(trials, results) if results else None
+        except ValueError as e:
+            _say(f"error: {e}")
+            return 2
+    for w in caught:
+        _say(f"warning: {w.message}")
+    if data is None:
+        _say("error: no trial could be analysed, nothing to tune on")
+        return 2
+    n_lab = int(sum(bool(v) for v in data.labelled))
+    if args.objective in ("conditional", "semi") and n_lab == 0:
+        _say(f"error: --objective {args.objective} needs labelled trials (a 'state' key); none of {data.n_trials} has one")
+        return 2
+    print(f"tuning on {data.n_trials} trials ({data.n_samples} analysis samples, {n_lab} labelled), "
+          f"objective {args.objective}, {args.epochs} epochs")
+    try:
+        from tqdm import tqdm
+
+        bar = tqdm(total=args.epochs, desc=f"tune {args.objective}", unit="epoch", file=sys.stderr)
+    except ImportError:  # pragma: no cover
+        bar = None
+
+    def progress(epoch, loss, model):
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss:.5g}")
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            model, hist = tune.fit(start, data, args.objective, epochs=args.epochs, lr=args.lr, callback=progress)
+        except ValueError as e:
+            _say(f"error: {e}")
+            return 2
+        finally:
+            if bar is not None:
+                bar.close()
+    for w in caught:
+        _say(f"warning: {w.message}")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        hmm_model.save_hmm(out, model)
+        png = out.with_name(out.stem + ".convergence.png")
+        _convergence_plot(png, hist, args.objective, data)
+    except OSError as e:
+        _say(f"error: --out {out}: cannot write ({e.strerror or e})")
+        return 2
+    print(f"wrote {out} and {png}: loss {hist[0]:.6g} -> {hist[-1]:.6g}")
+    if failures:
+        _say(f"{failures} of {len(paths)} trials could not be analysed and were left out")
+    return 0
+
+
+def _convergence_plot(path, hist, objective, data) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    ax.plot(range(1, len(hist) + 1), hist, lw=1.5, marker="." if len(hist) <= 50 else None)
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
+    ax.set_xlabel("epoch (full batch)" if objective != "em" else "EM iteration")
+    what = {"marginal": "-log p(features)", "conditional": "-log p(states | features)",
+            "semi": "semi-supervised loss", "em": "-log p(features), plain HMM"}[objective]
+    ax.set_ylabel(f"{what} per sample")
+    ax.set_title(f"HMM tuning: {objective}, {data.n_trials} trials, {data.n_samples} samples")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -114,6 +307,8 @@ def cmd_demo(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .readers import add_input_options
+
     ap = argparse.ArgumentParser(
         prog="contactjax",
         description="Contact states and contact geometry of a held peg from recorded tool poses.",
@@ -136,11 +331,41 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate)
 
     a = sub.add_parser("analyze", help="segment trials and estimate geometry; writes DIR/<stem>.json")
-    a.add_argument("trials", nargs="+", help="trial files (.npz), folders or globs")
+    a.add_argument(
+        "trials", nargs="+",
+        help="trial files (.npz, .csv, .bag, .db3, .mcap), ROS 2 bag folders, folders of .npz, or globs",
+    )
     a.add_argument("--out", required=True, help="output folder for result JSON files")
     a.add_argument("--preset", default="flexible", choices=["flexible", "rigid"])
     a.add_argument("--window", type=float, default=0.5, help="window length (s)")
+    a.add_argument("--hmm", default=None, help="decode the final passes with this tuned HMM (JSON from `contactjax tune`)")
+    a.add_argument(
+        "--task", default=None,
+        help="task file (TOML, see docs/tasks.md): states, contact models, HMM, windows; replaces --preset/--window",
+    )
+    add_input_options(a)
     a.set_defaults(func=cmd_analyze)
+
+    c = sub.add_parser("convert", help="read a CSV, ROS bag or joint-angle trial and write it as an NPZ trial")
+    c.add_argument("input", help="trial file (.npz, .csv, .bag, .db3, .mcap) or ROS 2 bag folder")
+    c.add_argument("--out", required=True, help="output trial file (.npz); <stem>.truth.json is written beside it when the input has one")
+    add_input_options(c)
+    c.set_defaults(func=cmd_convert)
+    t = sub.add_parser(
+        "tune",
+        help="tune the final-pass HMM on trials (gradient objectives or EM); writes HMM JSON + convergence PNG",
+    )
+    t.add_argument("trials", nargs="+", help="trial files, folders of .npz files, or globs ('state' labels used by the supervised objectives)")
+    t.add_argument("--out", required=True, help="output HMM file (.json); <stem>.convergence.png is written beside it")
+    t.add_argument("--objective", default="marginal", choices=["marginal", "conditional", "semi", "em"])
+    t.add_argument("--epochs", type=int, default=100, help="adam steps over all trials (EM: iterations)")
+    t.add_argument("--lr", type=float, default=0.05, help="adam learning rate")
+    t.add_argument("--preset", default="flexible", choices=["flexible", "rigid"], help="transition preset of the analysis and of the start")
+    t.add_argument("--start", default=None, help="start from this HMM file instead of the hand-set default")
+    from .readers import add_input_options as _add_input_options
+
+    _add_input_options(t)
+    t.set_defaults(func=cmd_tune)
     return ap
 
 

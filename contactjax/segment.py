@@ -433,12 +433,15 @@ def properties_from_fit(theta, res, n0, scales_used_counts):
 # --------------------------------------------------------------------------- pipeline
 
 
-def analyze(trial: Trial, config: AnalysisConfig | None = None) -> Result:
+def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Result:
     """Segment one trial into contact states and estimate the contact geometry.
 
     **Arguments:**
     - `trial`: a validated :class:`~contactjax.io.Trial` (poses in SI units).
     - `config`: :class:`AnalysisConfig`; defaults are the flexible HMM-2f preset.
+    - `hmm`: optional :class:`~contactjax.hmm_model.TaskHMM` (e.g. tuned by
+      :mod:`contactjax.tune`); passes >= 3 then decode with its observation transform
+      and matrices for the trial's time step instead of the hand-set ``PASS3_EMISSIONS``.
 
     **Returns:** a :class:`~contactjax.results.Result` with ``states`` (T,) in 1..4
     per original sample, ``properties`` (m, unit vectors), ``uncertainties``
@@ -562,8 +565,13 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None) -> Result:
             break
         g2, g3, tl = (np.asarray(v) for v in _sample_features(
             P_, R_, geom.n, geom.d, geom.R, geom.L, jnp.asarray(c), jnp.asarray(theta[7])))
-        obs = np.stack([np.arcsinh(g2 / (4 * sigma)), np.arcsinh(g3 / (4 * sigma)), _tilt_feature(tl)], axis=1)
-        new_path = _decode(obs, np.ones_like(obs, bool), task.PASS3_EMISSIONS, li, lt, N, state_of)
+        if hmm is None:
+            obs = np.stack([np.arcsinh(g2 / (4 * sigma)), np.arcsinh(g3 / (4 * sigma)), _tilt_feature(tl)], axis=1)
+            new_path = _decode(obs, np.ones_like(obs, bool), task.PASS3_EMISSIONS, li, lt, N, state_of)
+        else:
+            from .hmm_model import decode as _decode_tuned
+
+            new_path = _decode_tuned(hmm, g2, g3, tl, sigma, dt, N)
         passes[f"hmm{k}"] = new_path + 1
         if np.array_equal(new_path, path):
             converged = True
