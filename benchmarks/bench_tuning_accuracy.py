@@ -101,7 +101,9 @@ def main(argv=None):
     ap.add_argument("--rate", type=float, default=50.0, help="sampling rate (Hz); 0 = random 25..1000 Hz")
     ap.add_argument("--epochs", type=int, default=100)
     ap.add_argument("--lr", type=float, default=0.05)
-    ap.add_argument("--full", default="conditional,marginal,semi",
+    ap.add_argument("--clean-min", type=float, default=0.7,
+                    help="conditional_clean: label only trials the default analysis gets this right")
+    ap.add_argument("--full", default="conditional,marginal,semi,em,conditional_clean,conditional_clean_reg",
                     help="models re-analysed end to end (comma list; others only re-decoded)")
     ap.add_argument("--out", default="tuning_accuracy.json")
     ap.add_argument("--cache", default=None, help="folder to keep the default analyses in (reused when present)")
@@ -134,12 +136,21 @@ def main(argv=None):
     half = lab.copy()
     half[1::2] = False  # semi-supervised: labels on every other training trial only
     data_semi = eqx.tree_at(lambda s: s.labelled, data_train, jnp.asarray(half))
+    # "clean" labels: only trials whose default analysis agrees with their labels on >= 70 % of
+    # the samples; where it does not, the upstream geometry (plane, hole) is wrong and the
+    # final-pass features carry no information about the labels, so fitting them to the labels
+    # distorts the emissions for every other trial (a user with labels can apply this test too)
+    clean = lab & (acc_default_train >= args.clean_min)
+    data_clean = eqx.tree_at(lambda s: s.labelled, data_train, jnp.asarray(clean))
+    print(f"clean labelled training trials: {int(clean.sum())} of {int(lab.sum())}")
     runs = {
         "marginal": (data_train.without_labels(), "marginal", {}),
         "conditional": (data_train, "conditional", {}),
         "semi": (data_semi, "semi", {}),
         "em": (data_train.without_labels(), "em", {}),
-        "conditional_reg": (data_train, "conditional", {"reg": 1e-4}),
+        "conditional_reg": (data_train, "conditional", {"reg": 1e-3}),
+        "conditional_clean": (data_clean, "conditional", {}),
+        "conditional_clean_reg": (data_clean, "conditional", {"reg": 1e-3}),
         "conditional_trans": (data_train, "conditional", {"trainable": ("init_logits", "trans_logits")}),
         "conditional_emis": (data_train, "conditional", {"trainable": ("means", "log_scales", "log_gap_scale")}),
     }
