@@ -366,6 +366,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     _add_input_options(t)
     t.set_defaults(func=cmd_tune)
+    from .plots_cli import add_plot_parser
+
+    add_plot_parser(sub)
     return ap
 
 
