@@ -10,6 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from .task import STATE_NAMES  # noqa: E402
 
@@ -48,7 +49,8 @@ def plot_trial(axes, t, result, rigid=None, truth=None, title=""):
         ax_r.plot(ta, np.asarray(d["wall_gap"]) * mm, lw=0.8, label="ε3 wall gap")
         ax_r.plot(ta, np.asarray(d["window_rms_inserted"]) * mm, lw=0.8, label="ε4 inserted (window RMS)")
         ax_r.axhline(0.0, color="k", lw=0.5)
-        lin = max(4 * float(d["noise_scale"]) * mm, 1e-3)
+        # linear within a round power of ten above 4 sigma (keeps the 0 and decade ticks apart)
+        lin = 10.0 ** np.ceil(np.log10(max(4 * float(d["noise_scale"]) * mm, 1e-3)))
         ax_r.set_yscale("symlog", linthresh=lin)
     ax_r.set_ylabel("penetration (mm)")
     ax_r.set_title(title, fontsize=10)
@@ -272,7 +274,7 @@ def result_figure(result: dict, trial=None, title: str | None = None):
     if truth_states is not None:
         from .metrics import frame_accuracy
 
-        acc = f", frame accuracy {100 * frame_accuracy(truth_states, states):.1f}%"
+        acc = f", frame accuracy {100 * frame_accuracy(truth_states, states):.1f}% (3 samples around true transitions excluded)"
     name = result.get("name") or (trial.name if trial is not None else "")
     ax_g.set_title(title or f"{name}: {n} samples{acc}", fontsize=10)
 
@@ -378,9 +380,15 @@ def _strip(ax, vals, sds, names, xlabel):
         ax.axvline(float(np.median(vals[ok])), color="k", lw=0.8, ls="--")
     else:
         ax.text(0.5, 0.5, "no values", transform=ax.transAxes, ha="center", va="center")
-    ax.set_yticks([])
-    ax.set_ylim(-0.6, 0.6)
-    ax.set_xlabel(xlabel, fontsize=8)
+    if 0 < ok.sum() <= 25:  # few trials: name each dot
+        ax.set_yticks(y, [n for n, k in zip(names, ok) if k], fontsize=6)
+        ax.tick_params(axis="y", length=0)
+    else:
+        ax.set_yticks([])
+    ax.set_ylim(-0.4 - 0.2, 0.4 + 0.2)
+    ax.ticklabel_format(axis="x", useOffset=False, style="plain")
+    ax.xaxis.set_major_locator(MaxNLocator(5))
+    ax.set_xlabel(xlabel + " (dashed: median)", fontsize=8)
 
 
 def summary_figure(rows: list[dict], truths: dict[str, dict] | None = None, title: str = ""):
@@ -409,6 +417,7 @@ def summary_figure(rows: list[dict], truths: dict[str, dict] | None = None, titl
         ax.set_title("frame accuracy", fontsize=9)
     ax.set_xlabel("frame accuracy (%)", fontsize=8)
     ax.set_ylabel("trials", fontsize=8)
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     have_truth = any(r["name"] in truths for r in ok)
     err = summary_errors(ok, truths) if have_truth else None
     names = [r["name"] for r in ok]
