@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from dataclasses import dataclass
 from functools import partial
 
@@ -457,6 +458,14 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
     cfg = config or AnalysisConfig()
     # a Trial built directly (not by make_trial/load_trial) is validated here
     trial = check_trial(trial)
+    if not jax.config.jax_enable_x64:
+        warnings.warn(
+            "contactjax.analyze: float32 mode (CONTACTJAX_X64=0) is unsupported: gaps of "
+            "~1e-5 m on positions of ~1 m lose most of their digits, and the segmentation "
+            "can differ from float64; unset CONTACTJAX_X64 for results you report",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     t0 = time.perf_counter()
     poses0 = prepare_poses(trial, cfg.max_rate)
     N = poses0.t.shape[0]
