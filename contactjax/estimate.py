@@ -18,9 +18,9 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import contacts
-from .geometry import normal_from_angles, quat_to_rotmat, safe_sqrt, tangent_basis
+from .geometry import normal_from_angles, safe_sqrt, tangent_basis
 from .io import Trial
-from .lm import levenberg_marquardt
+from .lm import NONFINITE, LMResult, condition_number, levenberg_marquardt
 
 
 @dataclass(frozen=True)
@@ -74,6 +74,21 @@ def _average_quaternions(q: np.ndarray) -> np.ndarray:
     return m / np.linalg.norm(m, axis=-1, keepdims=True)
 
 
+def _quat_to_rotmat_np(q: np.ndarray) -> np.ndarray:
+    """numpy twin of :func:`geometry.quat_to_rotmat` for (N, 4) scalar-first quaternions."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    r = np.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ],
+        axis=-1,
+    )
+    return r.reshape(q.shape[:-1] + (3, 3))
+
+
 def prepare_poses(trial: Trial, max_rate: float = 50.0) -> Poses:
     """Block-average a trial down to at most ``max_rate`` Hz (noise falls as 1/sqrt(block)).
 
@@ -94,7 +109,8 @@ def prepare_poses(trial: Trial, max_rate: float = 50.0) -> Poses:
     pb = np.einsum("bk,bkj->bj", w, trial.position[idx])
     q = trial.quaternion[idx]
     qb = _average_quaternions(np.where(valid[..., None] > 0, q, q[:, :1, :]))
-    rot = np.asarray(quat_to_rotmat(jnp.asarray(qb)))
+    # numpy, not jax: an eager jax call here would compile anew for every trial length
+    rot = _quat_to_rotmat_np(qb)
     return Poses(t=tb, p=pb, rot=rot, sample_to_pose=np.arange(T) // block, block=block)
 
 
@@ -179,8 +195,114 @@ def face_linear_init(n, p, rot, mask):
     return jnp.stack([0.0, 0.0, d, R, L]), jnp.sum(res * res)
 
 
-def fit_face_window(p, rot, mask, max_iter: int = 30):
-    """Fit model 2 (free plane) to one window; multi-start over a cone of normals."""
+def _safe_unit(v, tiny):
+    """``(v / |v|, |v|, ok)`` with ``ok = |v| > tiny``; zero vector (and zero gradient) when not ok."""
+    nn = jnp.sum(v * v)
+    ok = nn > tiny * tiny
+    norm = jnp.sqrt(jnp.where(ok, nn, 1.0))
+    return jnp.where(ok, v / norm, 0.0), jnp.where(ok, norm, 0.0), ok
+
+
+def face_projection(beta, n0, p, rot, mask):
+    """Variable projection of model 2: for the normal ``n(beta)`` solve (d, R, L) exactly.
+
+    The face gap ``n.p + L n.a - d - R sqrt(1 - (n.a)^2)`` is linear in (d, R, L)
+    for a fixed normal. ``d`` is eliminated by centring over the valid samples,
+    then (L, R) by Gram-Schmidt (with re-orthogonalisation) of the centred
+    columns, which stays accurate when R and L are nearly collinear (small tilt
+    range: the flat valley that makes the 5-parameter LM slow). A direction at
+    rounding level is left out (its parameter is 0).
+
+    **Returns:** ``(projected residuals (M,) m, [d, R, L])``.
+    """
+    n = normal_from_angles(beta, n0)
+    na = rot[:, :, 2] @ n
+    s = safe_sqrt(1.0 - na * na)
+    y = p @ n
+    w = mask.astype(y.dtype)
+    cnt = jnp.maximum(jnp.sum(w), 1.0)
+    ym, um, vm = (jnp.sum(v * w) / cnt for v in (y, na, s))
+    yc, uc, vc = (y - ym) * w, (na - um) * w, (s - vm) * w
+    # r = yc + L uc - R vc
+    q1, nu, _ = _safe_unit(uc, 1e-13)
+    c12 = jnp.dot(q1, vc)
+    v1 = vc - c12 * q1
+    v1 = v1 - jnp.dot(q1, v1) * q1
+    q2, nv, _ = _safe_unit(v1, 1e-12 * jnp.sqrt(jnp.sum(vc * vc)) + 1e-13)
+    a1, a2 = jnp.dot(q1, yc), jnp.dot(q2, yc)
+    res = yc - a1 * q1 - a2 * q2
+    res = res - jnp.dot(q1, res) * q1 - jnp.dot(q2, res) * q2
+    # yc ~ -L uc + R vc = (-L nu + R c12) q1 + R nv q2
+    R = jnp.where(nv > 0, a2 / jnp.where(nv > 0, nv, 1.0), 0.0)
+    L = jnp.where(nu > 0, (R * c12 - a1) / jnp.where(nu > 0, nu, 1.0), 0.0)
+    d = ym + L * um - R * vm
+    return res, jnp.stack([d, R, L])
+
+
+def face_projected_residuals(beta, args):
+    """Residuals of model 2 with (d, R, L) projected out: beta = [beta1, beta2] about ``n0``."""
+    n0, p, rot, mask = args
+    return face_projection(beta, n0, p, rot, mask)[0]
+
+
+def cap_normals(n_c: Float[Array, "3"], n_points: int = 96, max_deg: float = 25.0) -> Float[Array, "G 3"]:
+    """``n_points`` unit normals spread evenly (Fibonacci spiral) over the cap of
+    half-angle ``max_deg`` around ``n_c``, ``n_c`` itself first."""
+    e1, e2 = tangent_basis(n_c)
+    k = np.arange(n_points)
+    cos_t = 1.0 - (1.0 - np.cos(np.deg2rad(max_deg))) * k / max(n_points - 1, 1)
+    sin_t = np.sqrt(np.maximum(1.0 - cos_t * cos_t, 0.0))
+    phi = k * np.pi * (3.0 - np.sqrt(5.0))
+    return (
+        cos_t[:, None] * n_c[None, :]
+        + (sin_t * np.cos(phi))[:, None] * e1[None, :]
+        + (sin_t * np.sin(phi))[:, None] * e2[None, :]
+    )
+
+
+#: Initial search of the face fit: candidate normals within FACE_CAP_DEG of -mean(a).
+FACE_CAP_POINTS, FACE_CAP_DEG = 96, 25.0
+
+
+def face_initial_normals(p, rot, mask, k: int = 1):
+    """Reference normals for a window: the ``k`` best of ``FACE_CAP_POINTS`` normals around ``-mean(a)``.
+
+    Each candidate is scored by its exact (projected) sum of squares, so the
+    search is over the two angles only. The 2-parameter problem has shallow
+    local minima in a broad valley, so the fit starts from several of them.
+
+    **Returns:** (k, 3) unit normals, best first.
+    """
+    a_mean = jnp.sum(rot[:, :, 2] * mask[:, None], axis=0)
+    n_c = -a_mean / jnp.linalg.norm(a_mean)
+    cands = cap_normals(n_c, FACE_CAP_POINTS, FACE_CAP_DEG)
+    zero = jnp.zeros(2, n_c.dtype)
+    sse = jax.vmap(lambda n: jnp.sum(face_projected_residuals(zero, (n, p, rot, mask)) ** 2))(cands)
+    _, idx = jax.lax.top_k(-jnp.where(jnp.isfinite(sse), sse, jnp.inf), k)
+    return cands[idx]
+
+
+def face_initial_normal(p, rot, mask):
+    """The best candidate of :func:`face_initial_normals` (3,)."""
+    return face_initial_normals(p, rot, mask, 1)[0]
+
+
+FACE_STARTS = 3
+
+
+#: initial damping of the face fit: the exact-Hessian model overshoots in the flat valley
+_FACE_LAMBDA0 = 0.1
+_FACE_HESSIAN = "exact"
+
+
+def fit_face_window_lm5(p, rot, mask, max_iter: int = 30):
+    """Fit model 2 to one window by LM on all five parameters (the original path).
+
+    From the best of a small cone of normals with (d, R, L) solved linearly. Fast
+    but, in the flat (R, L) valley of a window with little tilt variation, it
+    stops well short of the minimum within ``max_iter`` (see
+    ``benchmarks/bench_estimator.py``).
+    """
     a_mean = jnp.sum(rot[:, :, 2] * mask[:, None], axis=0)
     n_c = -a_mean / jnp.linalg.norm(a_mean)
     cands = _cone_normals(n_c)
@@ -192,14 +314,76 @@ def fit_face_window(p, rot, mask, max_iter: int = 30):
     return res, n0, _rms(res.cost, m, 5)
 
 
-@partial(jax.jit, static_argnames=("max_iter",))
-def fit_face_windows(win: Windows, max_iter: int = 30):
+#: ``method`` of :func:`fit_face_windows`: "varpro" (converged) or "lm5" (original, faster)
+FACE_METHODS = ("varpro", "lm5")
+
+
+def fit_face_window(p, rot, mask, max_iter: int = 30, method: str = "lm5"):
+    """Fit model 2 (free plane, R, L) to one window.
+
+    ``method="lm5"`` (default) runs :func:`fit_face_window_lm5`; ``method="varpro"`` what follows.
+
+    Variable projection: Levenberg–Marquardt over the two normal angles only,
+    with (d, R, L) solved exactly at every step (:func:`face_projection`), and the
+    exact Hessian (the residuals are at noise level but the valley is curved, so
+    Gauss-Newton crawls), from the best ``FACE_STARTS`` of ``FACE_CAP_POINTS``
+    grid normals, keeping the lowest cost. The returned :class:`~contactjax.lm.LMResult`
+    is that of the full 5-parameter problem at the solution (``x = [beta1,
+    beta2, d, R, L]``, its residuals, Jacobian and condition number); only
+    ``iterations`` and ``status`` come from the 2-parameter solve.
+
+    **Returns:** ``(LMResult, reference normal n0 (3,), rms (m))``.
+    """
+    if method not in FACE_METHODS:
+        raise ValueError(f"method must be one of {FACE_METHODS}, got {method!r}")
+    if method == "lm5":
+        return fit_face_window_lm5(p, rot, mask, max_iter)
+    starts = face_initial_normals(p, rot, mask, FACE_STARTS)
+
+    def solve(n0):
+        return levenberg_marquardt(
+            face_projected_residuals, jnp.zeros(2, p.dtype), (n0, p, rot, mask), max_iter=max_iter,
+            hessian=_FACE_HESSIAN, lambda0=_FACE_LAMBDA0,
+        )
+
+    vps = jax.vmap(solve)(starts)
+    best = jnp.argmin(jnp.where(jnp.isfinite(vps.cost), vps.cost, jnp.inf))
+    vp = jax.tree_util.tree_map(lambda v: v[best], vps)
+    n0 = starts[best]
+    args = (n0, p, rot, mask)
+    _, lin = face_projection(vp.x, n0, p, rot, mask)
+    theta = jnp.concatenate([vp.x, lin])
+    r = face_residuals(theta, args)
+    jac = jax.jacfwd(face_residuals)(theta, args)
+    cost = 0.5 * jnp.dot(r, r)
+    ok = jnp.isfinite(cost) & jnp.all(jnp.isfinite(theta))
+    res = LMResult(
+        x=theta,
+        cost=cost,
+        residuals=r,
+        jac=jac,
+        iterations=vp.iterations,
+        status=jnp.where(ok, vp.status, NONFINITE),
+        cond=condition_number(jac),
+    )
+    m = jnp.sum(mask)
+    return res, n0, _rms(res.cost, m, 5)
+
+
+@partial(jax.jit, static_argnames=("max_iter", "method"))
+def fit_face_windows(win: Windows, max_iter: int = 30, method: str = "lm5"):
     """Model 2 with free plane/R/L on every window (pass 1).
+
+    ``method``: ``"lm5"`` (default; LM on the five parameters, fast, often short
+    of the minimum at ``max_iter=30``) or ``"varpro"`` (variable projection with
+    an exact-Hessian LM from three starts: reaches scipy's tight minimum or a
+    lower one on >99% of face-contact windows, at several times the cost); see
+    :func:`fit_face_window` and ``benchmarks/bench_estimator.py``.
 
     **Returns:** ``(WindowFit, normals (W, 3))`` with ``theta = [beta1, beta2, d, R, L]``
     relative to each window's reference normal, and the fitted unit normals.
     """
-    res, n0, rms = jax.vmap(lambda p, r, m: fit_face_window(p, r, m, max_iter))(
+    res, n0, rms = jax.vmap(lambda p, r, m: fit_face_window(p, r, m, max_iter, method))(
         win.p, win.rot, win.mask
     )
     normals = jax.vmap(normal_from_angles)(res.x[:, :2], n0)

@@ -60,6 +60,33 @@ def condition_number(jac: Float[Array, "M P"]) -> Float[Array, ""]:
     return jnp.where(good, s[0] / jnp.where(good, smin, 1.0), jnp.inf)
 
 
+def solve_small(a: Float[Array, "P P"], b: Float[Array, " P"]) -> Float[Array, " P"]:
+    """``a^{-1} b`` by Gaussian elimination unrolled over the (static, small) size.
+
+    For the damped normal equations of LM (symmetric, positive definite for
+    Gauss-Newton). Elementwise code instead of a LAPACK call per problem, which
+    under ``vmap`` on CPU is a loop of tiny calls. A zero pivot gives non-finite
+    output, which LM treats as a rejected step. Sizes above 8 use
+    ``jnp.linalg.solve``.
+    """
+    p = a.shape[0]
+    if p > 8:
+        return jnp.linalg.solve(a, b)
+    m = [[a[i, k] for k in range(p)] + [b[i]] for i in range(p)]
+    for k in range(p):
+        inv = 1.0 / m[k][k]
+        for i in range(k + 1, p):
+            f = m[i][k] * inv
+            m[i] = [m[i][c] - f * m[k][c] if c > k else m[i][c] for c in range(p + 1)]
+    x = [None] * p
+    for i in reversed(range(p)):
+        acc = m[i][p]
+        for c in range(i + 1, p):
+            acc = acc - m[i][c] * x[c]
+        x[i] = acc / m[i][i]
+    return jnp.stack(x)
+
+
 def levenberg_marquardt(
     fn: Callable[[Float[Array, " P"], Any], Float[Array, " M"]],
     x0: Float[Array, " P"],
@@ -70,6 +97,7 @@ def levenberg_marquardt(
     ftol: float = 1e-12,
     gtol: float = 1e-14,
     lambda0: float = 1e-3,
+    hessian: str = "gauss-newton",
 ) -> LMResult:
     """Minimise ``0.5 * |fn(x, args)|^2`` from ``x0`` by Levenberg–Marquardt.
 
@@ -85,13 +113,30 @@ def levenberg_marquardt(
     - `max_iter`, `xtol`, `ftol`, `gtol`: iteration budget and stopping tolerances
       (relative step, relative cost decrease, infinity norm of the gradient).
     - `lambda0`: initial damping relative to the scaled Hessian.
+    - `hessian`: ``"gauss-newton"`` (``J^T J``, the classic LM) or ``"exact"``
+      (``J^T J + sum_i r_i grad^2 r_i``, second derivatives by ``jax.jacfwd``):
+      a damped Newton method that converges quadratically on large-residual
+      problems, where the residuals' curvature matters and Gauss-Newton crawls
+      (small P only: the second derivatives cost M P^2). An indefinite Hessian
+      is handled by the damping: steps whose quadratic model predicts no
+      decrease are rejected and the damping grows.
 
     **Returns:** an :class:`LMResult`; never raises for a bad problem (status says).
     """
+    if hessian not in ("gauss-newton", "exact"):
+        raise ValueError(f"hessian must be 'gauss-newton' or 'exact', got {hessian!r}")
     x0 = jnp.asarray(x0)
     if not jnp.issubdtype(x0.dtype, jnp.floating):
         x0 = x0.astype(float)
     jac_fn = jax.jacfwd(fn)
+    hess_fn = jax.jacfwd(jac_fn)
+
+    def model_hessian(x, r, j):
+        a = j.T @ j
+        if hessian == "exact":
+            a = a + jnp.einsum("m,mpq->pq", r, hess_fn(x, args))
+        return a
+
     r0 = fn(x0, args)
     j0 = jac_fn(x0, args)
     cost0 = 0.5 * jnp.dot(r0, r0)
@@ -101,14 +146,11 @@ def levenberg_marquardt(
         return (state["it"] < max_iter) & (~state["done"])
 
     def body(state):
-        x, r, j, cost, lam, nu, scale = (
-            state[k] for k in ("x", "r", "j", "cost", "lam", "nu", "scale")
+        x, r, j, a, g, cost, lam, nu, scale = (
+            state[k] for k in ("x", "r", "j", "a", "g", "cost", "lam", "nu", "scale")
         )
-        a = j.T @ j
-        g = j.T @ r
-        scale = jnp.maximum(scale, jnp.diag(a))
         dscale = jnp.where(scale > 0, scale, 1.0)
-        dx = jnp.linalg.solve(a + lam * jnp.diag(dscale), -g)
+        dx = solve_small(a + lam * jnp.diag(dscale), -g)
         x_new = x + dx
         r_new = fn(x_new, args)
         cost_new = 0.5 * jnp.dot(r_new, r_new)
@@ -117,26 +159,31 @@ def levenberg_marquardt(
         finite = jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(dx))
         rho = jnp.where(pred > 0, actual / jnp.where(pred > 0, pred, 1.0), -1.0)
         accept = finite & (rho > 1e-4)
+        # derivatives at the trial point only: a rejected step keeps (a, g) of x
         j_new = jac_fn(x_new, args)
+        a_new = model_hessian(x_new, r_new, j_new)
+        g_new = j_new.T @ r_new
         lam_acc = lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         small_step = jnp.linalg.norm(dx) <= xtol * (jnp.linalg.norm(x) + xtol)
         small_dec = actual <= ftol * cost
-        g_new = j_new.T @ r_new
         small_grad = jnp.max(jnp.abs(g_new)) <= gtol
         converged = accept & (small_step | small_dec | small_grad)
         # a rejected step whose predicted decrease is below the cost's rounding
-        # error means we are at the minimum to working precision (MINPACK's test)
-        lost_in_rounding = (~accept) & finite & (pred <= 64 * jnp.finfo(x.dtype).eps * cost)
+        # error means we are at the minimum to working precision (MINPACK's test;
+        # |pred|: with an exact, indefinite Hessian a negative pred is a bad step)
+        lost_in_rounding = (~accept) & finite & (jnp.abs(pred) <= 64 * jnp.finfo(x.dtype).eps * cost)
         converged = converged | lost_in_rounding
         stalled = (~accept) & (~lost_in_rounding) & ((lam * nu > 1e16) | small_step)
         new = dict(
             x=jnp.where(accept, x_new, x),
             r=jnp.where(accept, r_new, r),
             j=jnp.where(accept, j_new, j),
+            a=jnp.where(accept, a_new, a),
+            g=jnp.where(accept, g_new, g),
             cost=jnp.where(accept, cost_new, cost),
             lam=jnp.where(accept, lam_acc, lam * nu),
             nu=jnp.where(accept, 2.0, nu * 2.0),
-            scale=scale,
+            scale=jnp.where(accept, jnp.maximum(scale, jnp.diag(j_new.T @ j_new)), scale),
             it=state["it"] + 1,
             done=converged | stalled,
             status=jnp.where(converged, CONVERGED, jnp.where(stalled, STALLED, MAX_ITERATIONS)),
@@ -148,6 +195,8 @@ def levenberg_marquardt(
         x=x0,
         r=r0,
         j=j0,
+        a=model_hessian(x0, r0, j0),
+        g=g0,
         cost=cost0,
         lam=jnp.asarray(lambda0, x0.dtype),
         nu=jnp.asarray(2.0, x0.dtype),

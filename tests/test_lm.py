@@ -42,6 +42,7 @@ from contactjax.lm import (
     condition_number,
     gauss_newton_covariance,
     levenberg_marquardt,
+    solve_small,
 )
 
 import helpers as H
@@ -580,6 +581,18 @@ def face_batch():
         MASK.append(np.r_[np.ones(M_WIN, bool), np.zeros(M_PAD, bool)])
     win = E.Windows(p=jnp.asarray(np.array(P)), rot=jnp.asarray(np.array(ROT)), mask=jnp.asarray(np.array(MASK)))
     fit, normals = E.fit_face_windows(win)
+    _FACE_WIN["win"] = win
+    return truths, data, fit, np.asarray(normals)
+
+
+_FACE_WIN = {}
+
+
+@pytest.fixture(scope="module")
+def face_batch_varpro(face_batch):
+    """The same windows fitted with ``method="varpro"``."""
+    truths, data, _, _ = face_batch
+    fit, normals = E.fit_face_windows(_FACE_WIN["win"], method="varpro")
     return truths, data, fit, np.asarray(normals)
 
 
@@ -631,3 +644,91 @@ def test_fit_face_windows_constant_tilt_is_ill_conditioned(face_batch):
     # no NaN, whatever the conditioning
     assert np.all(np.isfinite(np.asarray(fit.theta)))
     assert int(fit.status[N_WIN]) != NONFINITE
+
+
+# ---------------------------------------------------------------------------
+# exact-Hessian LM, the unrolled small solve, the variable-projection face fit
+# ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("p", [1, 2, 3, 5, 6, 9])
+def test_solve_small_vs_numpy(p):
+    rng = np.random.default_rng(p)
+    g = rng.normal(size=(p, p))
+    a = g @ g.T + 1e-3 * np.eye(p)  # SPD, as LM's damped normal equations
+    b = rng.normal(size=p)
+    x = np.asarray(jax.jit(solve_small)(jnp.asarray(a), jnp.asarray(b)))
+    np.testing.assert_allclose(x, np.linalg.solve(a, b), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("case", ["exp", "circle", "rosenbrock"])
+def test_exact_hessian_reaches_scipy_minimum(case):
+    rng = np.random.default_rng(5)
+    if case == "exp":
+        fn, args, x0 = exp_residuals, exp_data(rng, noise=0.2), np.array([1.0, 0.5, 0.0])
+    elif case == "circle":
+        fn, args, x0 = circle_residuals, circle_data(rng, noise=0.5, arc=np.pi), np.array([0.0, 0.0, 1.0])
+    else:
+        fn, args, x0 = rosenbrock, None, np.array([-1.2, 1.0])
+    res = _solver(fn, max_iter=200, hessian="exact")(x0, args)
+    ref = _scipy(fn, x0, args)
+    assert int(res.status) == CONVERGED
+    if ref.cost < 1e-20:
+        assert float(res.cost) < 1e-20
+    else:
+        assert float(res.cost) == pytest.approx(ref.cost, rel=1e-10)
+    np.testing.assert_allclose(res.x, ref.x, rtol=1e-6, atol=1e-9)
+
+
+def test_unknown_hessian_raises():
+    with pytest.raises(ValueError, match="hessian"):
+        levenberg_marquardt(exp_residuals, jnp.zeros(3), exp_data(np.random.default_rng(0)), hessian="bfgs")
+
+
+def test_fit_face_windows_varpro_recovers_truth_and_matches_lm5(face_batch_varpro, face_batch):
+    """varpro on the well-posed windows: truth within the same bounds, cost no higher than lm5's."""
+    truths, data, fit, normals = face_batch_varpro
+    fit5 = face_batch[2]
+    theta = np.asarray(fit.theta)
+    for w in range(N_WIN):
+        n, d, R, L = truths[w]
+        assert int(fit.status[w]) == CONVERGED, w
+        assert np.rad2deg(np.arccos(np.clip(normals[w] @ n, -1, 1))) < 0.5
+        assert abs(theta[w, 3] / R - 1) < 0.03 and abs(theta[w, 4] / L - 1) < 0.03, w
+        assert float(fit.rms[w]) <= float(fit5.rms[w]) * (1 + 1e-9), w
+    assert np.all(np.isfinite(theta))
+    assert float(fit.cond[N_WIN]) > 1e3  # constant tilt stays flagged ill-conditioned
+
+
+def test_face_projection_is_exact_linear_least_squares(face_batch):
+    """For a fixed normal, (d, R, L) from the projection equal numpy's lstsq, and the
+    projected residual equals the full face residual at those parameters."""
+    truths, data, fit, normals = face_batch
+    rng = np.random.default_rng(3)
+    for w in range(3):
+        p, rot = data[w]
+        n0 = jnp.asarray(truths[w][0])
+        mask = jnp.ones(p.shape[0], bool)
+        beta = jnp.asarray(rng.normal(scale=0.05, size=2))
+        res, lin = E.face_projection(beta, n0, jnp.asarray(p), jnp.asarray(rot), mask)
+        n = np.asarray(normal_from_angles(beta, n0))
+        na = rot[:, :, 2] @ n
+        X = np.column_stack([np.ones_like(na), np.sqrt(1 - na * na), -na])  # r = n.p - d - R s + L na
+        sol = np.linalg.lstsq(X, p @ n, rcond=None)[0]
+        np.testing.assert_allclose(np.asarray(lin), sol, rtol=1e-7, atol=1e-12)
+        full = E.face_residuals(jnp.concatenate([beta, lin]), (n0, jnp.asarray(p), jnp.asarray(rot), mask))
+        np.testing.assert_allclose(np.asarray(res), np.asarray(full), atol=1e-13)
+
+
+def test_fit_face_windows_scipy_cannot_improve(face_batch_varpro):
+    """scipy lm (tight) started from the varpro face fits lowers no cost by more than 1e-9 relative."""
+    truths, data, fit, normals = face_batch_varpro
+    theta = np.asarray(fit.theta)
+    for w in range(N_WIN):
+        p, rot = data[w]
+        Q = H.frame_with_z(normals[w])
+        res_fn, jac_fn = H.np_face_model(Q, p, rot)
+        x = np.array([0.0, 0.0, theta[w, 2], theta[w, 3], theta[w, 4]])
+        c0 = 0.5 * np.sum(res_fn(x) ** 2)
+        ref = least_squares(res_fn, x, jac=jac_fn, **SCIPY_TOL)
+        assert ref.cost >= c0 * (1 - 1e-9), (w, c0, ref.cost)
