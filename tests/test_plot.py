@@ -235,3 +235,16 @@ def test_plot_errors_exit_2(tmp_path, capsys, case):
     err = capsys.readouterr().err
     assert err.startswith("error:") and expect in err and "Traceback" not in err
     assert not (tmp_path / "f.png").exists()
+
+
+def test_result_without_traces_still_plots_bands(tmp_path):
+    """A "no contact" result keeps only analysis_t and a warning: bands and table, a note instead of traces."""
+    res, _ = _synthetic()
+    res["diagnostics"] = {"analysis_t": res["diagnostics"]["analysis_t"], "block": BLOCK, "warning": "no contact found"}
+    res["states"] = [1] * len(res["states"])
+    res["passes"] = {}
+    (tmp_path / "r.json").write_text(json.dumps(res))
+    fig = plot.result_figure(plot.load_result(tmp_path / "r.json"))
+    assert "no contact found" in fig.axes[0].texts[0].get_text()
+    _, rows = _band_axes(fig)
+    assert list(rows) == ["estimate"]
