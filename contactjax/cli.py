@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import glob
+import os
 import sys
 from pathlib import Path
 
@@ -306,6 +307,54 @@ def cmd_demo(args) -> int:
     return run_demo(out=Path(args.out), n=args.n, seed=args.seed, noise=args.noise)
 
 
+def cmd_batch(args) -> int:
+    """Analyse many trials in length buckets; results, summary.csv, resume."""
+    from functools import partial
+
+    from .batch import BatchError, run_batch
+    from .lockstep import local_devices
+    from .readers import load_from_args
+    from .segment import AnalysisConfig
+
+    cfg = AnalysisConfig(preset=args.preset, window_s=args.window)
+    hmm = None
+    if getattr(args, "hmm", None):
+        from .hmm_model import load_hmm
+
+        try:
+            hmm = load_hmm(args.hmm)
+        except (OSError, ValueError) as e:
+            _error(f"error: {e}")
+            return 2
+    try:
+        if args.distributed:
+            import jax
+
+            jax.distributed.initialize()
+        devices = local_devices(args.devices)
+        inputs = args.trials
+        if args.distributed:
+            import jax
+
+            from .batch import discover
+
+            inputs = discover(inputs)[jax.process_index() :: jax.process_count()]
+        outcomes = run_batch(
+            inputs, args.out, cfg, hmm=hmm, devices=devices, resume=args.resume, chunk=args.chunk,
+            loader=partial(load_from_args, args=args), diagnostics=not args.no_diagnostics,
+        )
+    except (BatchError, ValueError) as e:
+        _error(f"error: {e}")
+        return 2
+    failed = [o for o in outcomes if o.status == "failed"]
+    for o in failed:
+        _error(f"error: {o.error}")
+    n_ok = sum(o.status == "ok" for o in outcomes)
+    n_res = sum(o.status == "resumed" for o in outcomes)
+    print(f"{n_ok} analysed, {n_res} resumed, {len(failed)} failed; results and summary.csv in {args.out}/")
+    return 2 if failed else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .readers import add_input_options
 
@@ -351,6 +400,27 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", required=True, help="output trial file (.npz); <stem>.truth.json is written beside it when the input has one")
     add_input_options(c)
     c.set_defaults(func=cmd_convert)
+
+    b = sub.add_parser(
+        "batch",
+        help="analyse many trials in length buckets (vmap over trials, sharded over devices); "
+        "writes DIR/<stem>.json and DIR/summary.csv",
+    )
+    b.add_argument("trials", nargs="+", help="trial files, folders of .npz files, or globs")
+    b.add_argument("--out", required=True, help="output folder for result JSON files and summary.csv")
+    b.add_argument("--preset", default="flexible", choices=["flexible", "rigid"])
+    b.add_argument("--window", type=float, default=0.5, help="window length (s)")
+    b.add_argument("--resume", action="store_true", help="skip trials whose result file exists and is valid")
+    b.add_argument("--devices", type=int, default=None,
+                   help="devices to shard the trial axis over (default: all local devices; on the CPU "
+                   "this many host devices are created)")
+    b.add_argument("--chunk", type=int, default=16, help="trials analysed together in lock step")
+    b.add_argument("--no-diagnostics", action="store_true", help="leave per-sample diagnostics out of the result files")
+    b.add_argument("--distributed", action="store_true",
+                   help="multi-host run: call jax.distributed.initialize() (configured by its environment "
+                   "variables) and analyse this process's share of the trials")
+    add_input_options(b)
+    b.set_defaults(func=cmd_batch)
     t = sub.add_parser(
         "tune",
         help="tune the final-pass HMM on trials (gradient objectives or EM); writes HMM JSON + convergence PNG",
@@ -372,7 +442,41 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _host_devices(argv) -> None:
+    """``batch --devices N`` on the CPU: ask XLA for N host devices before JAX starts."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "batch" not in argv or "--devices" not in argv:
+        return
+    try:
+        n = int(argv[argv.index("--devices") + 1])
+    except (IndexError, ValueError):
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags and n > 1:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
+def _compile_cache() -> None:
+    """Keep compiled programs on disk between runs (``$CONTACTJAX_CACHE_DIR``, default
+    ``~/.cache/contactjax/jax``; ``off`` disables), so a second run skips compilation."""
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return  # the user configured JAX's cache directly
+    where = os.environ.get("CONTACTJAX_CACHE_DIR", str(Path.home() / ".cache" / "contactjax" / "jax"))
+    if where.strip().lower() in ("", "0", "off", "none", "false"):
+        return
+    import jax
+
+    try:
+        Path(where).mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return  # a read-only home: run without the cache
+    jax.config.update("jax_compilation_cache_dir", where)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
 def main(argv=None) -> int:
+    _host_devices(argv)
+    _compile_cache()
     args = build_parser().parse_args(argv)
     return int(args.func(args) or 0)
 

@@ -9,7 +9,6 @@ sample; windows that reach past the trial's ends are masked, never dropped.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import partial
 
 import equinox as eqx
 import jax
@@ -18,6 +17,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import contacts
+from .lockstep import batchable
 from .geometry import normal_from_angles, safe_sqrt, tangent_basis
 from .io import Trial
 from .lm import NONFINITE, LMResult, condition_number, levenberg_marquardt
@@ -370,7 +370,7 @@ def fit_face_window(p, rot, mask, max_iter: int = 30, method: str = "lm5"):
     return res, n0, _rms(res.cost, m, 5)
 
 
-@partial(jax.jit, static_argnames=("max_iter", "method"))
+@batchable(static_argnames=("max_iter", "method"))
 def fit_face_windows(win: Windows, max_iter: int = 30, method: str = "lm5"):
     """Model 2 with free plane/R/L on every window (pass 1).
 
@@ -438,7 +438,7 @@ def _lateral_mean(geom: PegPlane, p, rot, mask):
     return jnp.dot(bm, e1), jnp.dot(bm, e2)
 
 
-@partial(jax.jit, static_argnames=("max_iter",))
+@batchable(static_argnames=("max_iter",))
 def fit_hole_windows(win: Windows, geom: PegPlane, rh_ratio: float = 0.97, max_iter: int = 20):
     """Models 3 and 4 with the plane, R and L fixed, on every window (pass 2).
 
@@ -490,7 +490,7 @@ def _grow_one(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, k_in:
     return theta, g
 
 
-@partial(jax.jit, static_argnames=("rounds", "max_iter"))
+@batchable(static_argnames=("rounds", "max_iter"))
 def grow_face_hypotheses(
     theta: Float[Array, "H 5"],
     n0: Float[Array, "H 3"],

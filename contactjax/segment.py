@@ -16,7 +16,6 @@ import os
 import time
 import warnings
 from dataclasses import dataclass
-from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -40,6 +39,7 @@ from .estimate import (
 from .geometry import normal_from_angles, safe_sqrt, tangent_basis
 from .io import Trial, check_trial
 from .lm import levenberg_marquardt
+from .lockstep import batchable
 from .results import Result
 
 
@@ -120,7 +120,7 @@ def _check_config(cfg) -> None:
 # --------------------------------------------------------------------------- per-sample features
 
 
-@jax.jit
+@batchable
 def _sample_features(p, rot, n, d, R, L, c, Rh):
     g2 = jax.vmap(contacts.face_gap, in_axes=(0, 0, None, None, None, None))(p, rot, n, d, R, L)
     g3 = jax.vmap(contacts.wall_gap, in_axes=(0, 0, None, None, None, None, None))(
@@ -147,7 +147,7 @@ def _decode(obs, obs_mask, table, log_init, log_trans, length=None, state_of=Non
     return path if state_of is None else np.asarray(state_of)[path]
 
 
-_viterbi = jax.jit(hmm.viterbi)
+_viterbi = batchable(hmm.viterbi)
 
 
 def _hmm_matrices(preset: str, dt: float, cfg: AnalysisConfig):
@@ -167,7 +167,7 @@ def _robust_scale(r: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(r - med)))
 
 
-@jax.jit
+@batchable
 def _face_pool_step(theta0, n0, p, rot, mask):
     res = levenberg_marquardt(face_residuals, theta0, (n0, p, rot, mask), max_iter=50)
     return res, face_residuals(res.x, (n0, p, rot, jnp.ones(mask.shape, bool)))
@@ -190,12 +190,12 @@ def _pooled_lm(step, theta0, sel: np.ndarray, rounds: int = 3, k: float = 4.0):
     return res, inl
 
 
-@jax.jit
+@batchable
 def _face_gaps(p, rot, n, d, R, L):
     return jax.vmap(contacts.face_gap, in_axes=(0, 0, None, None, None, None))(p, rot, n, d, R, L)
 
 
-@jax.jit
+@batchable
 def _face_profile_L(starts, n0, p, rot, mask):
     """Face fits with the peg length held at each start's L: (thetas (S, 5), costs (S,))."""
 
@@ -271,13 +271,13 @@ def _joint_residuals(theta, args):
     )
 
 
-@partial(jax.jit, static_argnames=("free",))
+@batchable(static_argnames=("free",))
 def _joint_fit(theta0, n0, p, rot, m2, m3, m4, scales, free=tuple(range(8))):
     """LM on the parameters ``free`` (indices into theta) with the others held."""
     return _joint_fit_one(theta0, n0, p, rot, m2, m3, m4, scales, free)
 
 
-@partial(jax.jit, static_argnames=("free",))
+@batchable(static_argnames=("free",))
 def _joint_fit_multi(thetas, n0, p, rot, m2, m3, m4, scales, free=tuple(range(8))):
     """:func:`_joint_fit` from several starts at once (vmap over the first axis of ``thetas``)."""
     return jax.vmap(lambda th: _joint_fit_one(th, n0, p, rot, m2, m3, m4, scales, free))(thetas)
@@ -666,7 +666,7 @@ def _final_properties(poses, n0, theta, path, sigma, erode=0):
 HYP_LENGTHS = (0.04, 0.07, 0.11, 0.17, 0.27)
 
 
-@jax.jit
+@batchable
 def _window_dR(n, L, p, rot, mask):
     """Exact (d, R) of the face gap for fixed normals ``n`` (H, 3) and lengths ``L`` (H,)
     on windows (H, M, ...). **Returns:** theta (H, 5) = [0, 0, d, R, L]."""

@@ -1,0 +1,216 @@
+"""End-to-end batch re-analysis throughput, and one very long trial's time and peak memory.
+
+What it measures (one run, same machine, ratios in the same run):
+
+1. ``run_batch`` (lock-step batching, every trial's result JSON + summary.csv written)
+   on N trials of ``--duration`` s at ``--rate`` Hz for each N in ``--sizes``: trials/s
+   and seconds per trial, after a warm-up run that compiles every program (compile
+   time reported apart). A plain loop of ``contactjax.analyze`` over the first
+   ``--baseline`` trials is the baseline, timed in the same run.
+2. ``--long``: one trial of ``--long-samples`` samples at ``--long-rate`` Hz analysed
+   in a fresh subprocess: wall time and the process's peak resident memory
+   (``ru_maxrss``), so the figure is that trial's alone.
+
+Trials are simulated (likely sequences repeated to fill the duration); beyond
+``--distinct`` trials, copies get fresh measurement noise so no two are equal.
+
+Usage::
+
+    python benchmarks/bench_batch.py --sizes 1,10,100 --out bench_batch.json
+    python benchmarks/bench_batch.py --sizes 1000 --devices 2
+    python benchmarks/bench_batch.py --sizes 0 --long
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def _prelude_devices(argv):
+    """``--devices N`` on the CPU needs N host devices before JAX starts."""
+    if "--devices" in argv:
+        n = argv[argv.index("--devices") + 1]
+        flags = os.environ.get("XLA_FLAGS", "")
+        if "xla_force_host_platform_device_count" not in flags and int(n) > 1:
+            os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
+_prelude_devices(sys.argv)
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from contactjax import analyze  # noqa: E402
+from contactjax.batch import run_batch  # noqa: E402
+from contactjax.io import make_trial, save_trial  # noqa: E402
+from contactjax.lockstep import local_devices  # noqa: E402
+from contactjax.simulate import SimConfig, simulate_trial  # noqa: E402
+
+
+def long_trial(duration: float, rate: float, seed: int, noise=(5e-5, 8.726646259971648e-4)):  # 0.05 mm, 0.05 deg
+    """A simulated trial of exactly ``duration`` s: likely sequences repeated, then cropped."""
+    rng = np.random.default_rng(seed)
+    reps = max(1, int(np.ceil(duration / 10.0)))
+    seq = [1] + [2, 3, 4, 1] * reps
+    cfg = SimConfig(rate=rate, noise_position=noise[0], noise_angle=noise[1], sequence=seq)
+    tr = simulate_trial(rng, cfg, name=f"long_{seed:04d}")
+    n = int(round(duration * rate))
+    if tr.t.shape[0] < n:
+        raise RuntimeError(f"simulated {tr.t.shape[0]} samples, wanted {n}; raise reps")
+    return make_trial(tr.t[:n], tr.position[:n], tr.quaternion[:n], tr.state[:n], name=tr.name)
+
+
+def make_trials(n: int, duration: float, rate: float, distinct: int, seed: int = 0):
+    base = [long_trial(duration, rate, seed + i) for i in range(min(n, distinct))]
+    rng = np.random.default_rng(seed + 10_000)
+    out = list(base)
+    for i in range(len(base), n):
+        b = base[i % len(base)]
+        p = b.position + 5e-5 * rng.standard_normal(b.position.shape)
+        out.append(make_trial(b.t, p, b.quaternion, b.state, name=f"{b.name}_copy{i:05d}"))
+    return out
+
+
+def write_trials(trials, folder: Path):
+    folder.mkdir(parents=True, exist_ok=True)
+    for tr in trials:
+        save_trial(folder / f"{tr.name}.npz", tr)
+
+
+def time_batch(folder: Path, out: Path, devices, chunk: int) -> float:
+    t0 = time.perf_counter()
+    outcomes = run_batch([folder], out, devices=devices, chunk=chunk, progress=False, diagnostics=False)
+    dt = time.perf_counter() - t0
+    bad = [o for o in outcomes if o.status != "ok"]
+    if bad:
+        raise RuntimeError(f"{len(bad)} trials failed, first: {bad[0].error}")
+    return dt
+
+
+LONG_CHILD = """
+import resource, sys, time, json
+import numpy as np
+sys.path.insert(0, {here!r})
+import bench_batch as bb
+from contactjax import analyze
+tr = bb.long_trial({duration}, {rate}, 7)
+rss_data = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+t0 = time.perf_counter()
+res = analyze(tr)
+dt = time.perf_counter() - t0
+acc = float(np.mean(res.states == tr.state))
+print(json.dumps({{"samples": int(tr.t.shape[0]), "seconds": dt,
+                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                  "rss_after_simulation_mb": rss_data / 1024, "raw_accuracy": acc,
+                  "timings": res.timings}}))
+"""
+
+
+def run_long(samples: int, rate: float) -> dict:
+    code = LONG_CHILD.format(here=str(Path(__file__).parent), duration=samples / rate, rate=rate)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    if proc.returncode != 0:
+        return {"error": proc.stderr[-2000:], "samples": samples}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default="1,10,100", help="comma-separated trial counts (0: none)")
+    ap.add_argument("--duration", type=float, default=60.0, help="seconds per trial")
+    ap.add_argument("--rate", type=float, default=25.0, help="Hz")
+    ap.add_argument("--distinct", type=int, default=32, help="distinct simulated trials (the rest are noisy copies)")
+    ap.add_argument("--baseline", type=int, default=4, help="trials in the plain analyze() loop baseline")
+    ap.add_argument("--devices", type=int, default=None, help="devices to shard over (CPU: host devices)")
+    ap.add_argument("--chunk", type=int, default=16)
+    ap.add_argument("--long", action="store_true", help="also time one long trial (subprocess, peak RSS)")
+    ap.add_argument("--long-samples", type=int, default=1_000_000)
+    ap.add_argument("--long-rate", type=float, default=1000.0)
+    ap.add_argument("--out", default=None, help="write the figures as JSON here")
+    args = ap.parse_args(argv)
+
+    sizes = [int(s) for s in args.sizes.split(",") if int(s) > 0]
+    devices = local_devices(args.devices)
+    info = {
+        "machine": f"{platform.machine()} {os.cpu_count()} cpus, {platform.system()}",
+        "jax": jax.__version__, "backend": jax.default_backend(), "devices": len(devices),
+        "trial": f"{args.duration:g} s at {args.rate:g} Hz", "chunk": args.chunk,
+    }
+    print("# bench_batch:", json.dumps(info))
+    report: dict = {"info": info, "rows": []}
+    with tempfile.TemporaryDirectory(prefix="bench_batch_") as tmp:
+        tmp = Path(tmp)
+        if sizes:
+            n_max = max(sizes)
+            t0 = time.perf_counter()
+            trials = make_trials(n_max, args.duration, args.rate, args.distinct)
+            print(f"simulated {n_max} trials in {time.perf_counter() - t0:.1f} s")
+            # warm-up: compile every program a chunk of this bucket uses (full chunk and lone calls)
+            warm = tmp / "warm"
+            write_trials(trials[: min(args.chunk, n_max)], warm)
+            t0 = time.perf_counter()
+            time_batch(warm, tmp / "warm_out", devices, args.chunk)
+            t_first = time.perf_counter() - t0
+            t_again = time_batch(warm, tmp / "warm_out2", devices, args.chunk)
+            compile_s = max(t_first - t_again, 0.0)
+            report["compile_s"] = compile_s
+            print(f"compile (first minus second run of {min(args.chunk, n_max)} trials): {compile_s:.1f} s")
+            # baseline: analyze() one trial after another (its programs compiled first)
+            nb = min(args.baseline, n_max)
+            analyze(trials[0])
+            t0 = time.perf_counter()
+            for tr in trials[:nb]:
+                analyze(tr)
+            base_per_trial = (time.perf_counter() - t0) / nb
+            report["baseline_s_per_trial"] = base_per_trial
+            for n in sizes:
+                folder = tmp / f"n{n}"
+                write_trials(trials[:n], folder)
+                dt = time_batch(folder, tmp / f"out{n}", devices, args.chunk)
+                row = {"trials": n, "seconds": dt, "trials_per_s": n / dt, "s_per_trial": dt / n,
+                       "speedup_vs_loop": base_per_trial / (dt / n)}
+                report["rows"].append(row)
+                print(f"  {n} trials: {dt:.1f} s", flush=True)
+        if args.long:
+            print(f"long trial: {args.long_samples} samples at {args.long_rate:g} Hz (subprocess) ...", flush=True)
+            report["long"] = run_long(args.long_samples, args.long_rate)
+
+    print()
+    if report["rows"]:
+        print(f"plain analyze() loop baseline: {report['baseline_s_per_trial']:.2f} s/trial; "
+              f"compile {report['compile_s']:.1f} s (apart)")
+        print("| trials | wall (s) | trials/s | s/trial | vs analyze() loop |")
+        print("|---:|---:|---:|---:|---:|")
+        for r in report["rows"]:
+            print(f"| {r['trials']} | {r['seconds']:.1f} | {r['trials_per_s']:.3f} | {r['s_per_trial']:.2f} | "
+                  f"{r['speedup_vs_loop']:.2f}x |")
+        r1000 = [r for r in report["rows"] if r["trials"] >= 1000]
+        target = "1,000 trials in <= 60 s after compile"
+        if r1000:
+            print(f"target {target}: {'met' if r1000[0]['seconds'] <= 60 else 'NOT met'} ({r1000[0]['seconds']:.0f} s)")
+        else:
+            last = report["rows"][-1]
+            print(f"target {target}: at the measured {last['s_per_trial']:.2f} s/trial, 1,000 trials take "
+                  f"~{1000 * last['s_per_trial']:.0f} s (extrapolated, not measured)")
+    if "long" in report:
+        lg = report["long"]
+        if "error" in lg:
+            print("long trial FAILED:", lg["error"][-500:])
+        else:
+            print(f"long trial: {lg['samples']} samples analysed in {lg['seconds']:.1f} s, peak RSS "
+                  f"{lg['peak_rss_mb']:.0f} MB (target <= 2048 MB: {'met' if lg['peak_rss_mb'] <= 2048 else 'NOT met'})")
+    if args.out:
+        Path(args.out).write_text(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

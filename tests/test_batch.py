@@ -1,0 +1,263 @@
+"""Tests of batch re-analysis: lock-step batching, sharding, buckets, summary, resume, SIGKILL.
+
+References: the lock-step executor against direct calls of the same kernels; the
+batch pipeline against :func:`contactjax.analyze` run trial by trial; a run killed
+with SIGKILL and resumed against an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from contactjax import analyze
+from contactjax.batch import BatchError, discover, run_batch, valid_result
+from contactjax.io import load_trial, save_trial
+from contactjax.lm import levenberg_marquardt
+from contactjax.lockstep import Lockstep, batchable, local_devices
+from contactjax.simulate import simulate_many
+
+# ---------------------------------------------------------------- lock-step executor
+
+
+def _exp_residuals(x, args):
+    t, y = args
+    return x[0] * jnp.exp(-x[1] * t) - y
+
+
+@batchable(static_argnames=("max_iter",))
+def _fit(x0, t, y, max_iter=40):
+    res = levenberg_marquardt(_exp_residuals, x0, (t, y), max_iter=max_iter)
+    return res.x, res.cost
+
+
+def _problem(seed, m):
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 2.0, m)
+    a, k = 1.0 + rng.random(), 0.5 + rng.random()
+    return t, a * np.exp(-k * t) + 0.01 * rng.standard_normal(m)
+
+
+def _job(seed, m):
+    """Python control flow around two kernel calls, as the pipeline does."""
+
+    def run():
+        t, y = _problem(seed, m)
+        x, c = _fit(jnp.array([1.0, 1.0]), t, y)
+        if float(c) > 1.0:  # data-dependent branch between kernel calls
+            raise AssertionError("unexpected")
+        x2, c2 = _fit(x * 0.9, t, y, max_iter=10)
+        if seed == 3:
+            raise RuntimeError("job 3 fails on purpose")
+        return np.asarray(x2), float(c2)
+
+    return run
+
+
+def test_lockstep_matches_direct_calls_and_isolates_failures():
+    sizes = [30, 30, 30, 30, 45, 45, 30]
+    direct = []
+    for s, m in enumerate(sizes):
+        try:
+            direct.append(_job(s, m)())
+        except RuntimeError as e:
+            direct.append(e)
+    ex = Lockstep()
+    out = ex.run([_job(s, m) for s, m in enumerate(sizes)])
+    for s, (d, o) in enumerate(zip(direct, out)):
+        if s == 3:
+            assert isinstance(o, RuntimeError) and "on purpose" in str(o)
+            continue
+        np.testing.assert_allclose(o[0], d[0], rtol=1e-12, atol=1e-14)
+        assert o[1] == pytest.approx(d[1], rel=1e-10, abs=1e-16)
+    # calls were grouped: 7 jobs x 2 kernel calls in far fewer groups, split by shape and static args
+    assert ex.stats["lanes"] == 2 * len(sizes) - 1 or ex.stats["lanes"] == 2 * len(sizes)
+    assert ex.stats["groups"] <= 6
+
+
+def test_lockstep_outside_a_batch_is_plain_jit():
+    t, y = _problem(0, 20)
+    x, c = _fit(jnp.array([1.0, 1.0]), t, y)
+    x_ref, c_ref = _fit.jitted(jnp.array([1.0, 1.0]), t, y)
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(x_ref))
+
+
+def test_local_devices_error_names_the_flag():
+    with pytest.raises(ValueError, match="xla_force_host_platform_device_count"):
+        local_devices(len(jax.local_devices()) + 1)
+
+
+SHARD_SCRIPT = textwrap.dedent(
+    """
+    import sys, numpy as np, jax
+    sys.path.insert(0, {tests!r})
+    import test_batch as tb
+    from contactjax.lockstep import Lockstep
+    assert len(jax.local_devices()) == 4, jax.local_devices()
+    jobs = lambda: [tb._job(s, m) for s, m in enumerate([30] * 6 + [45] * 3)]
+    one = Lockstep(jax.local_devices()[:1]).run(jobs())
+    four = Lockstep(jax.local_devices()).run(jobs())
+    for a, b in zip(one, four):
+        if isinstance(a, Exception):
+            assert type(a) is type(b)
+            continue
+        assert np.array_equal(a[0], b[0]) and a[1] == b[1], (a, b)
+    print("IDENTICAL")
+    """
+)
+
+
+def test_sharded_over_four_host_devices_is_identical_to_one():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    code = SHARD_SCRIPT.format(tests=str(Path(__file__).parent))
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "IDENTICAL" in proc.stdout
+
+
+# ---------------------------------------------------------------- batch pipeline
+
+PROPS = ("peg_radius", "peg_length", "hole_radius", "hole_center", "hole_axis")
+
+
+def _same_result(a: dict, b: dict, rtol=1e-7, atol=1e-9):
+    """Same states; properties equal to 1e-9 m. Not bitwise: a trial batched with other
+    trials runs its kernels in a different vmap group, which reorders floating-point
+    work; the LM stops at its tolerance, so results differ in the last ~7 digits."""
+    assert a["states"] == b["states"]
+    for k in PROPS:
+        x, y = a["properties"][k], b["properties"][k]
+        assert (x is None) == (y is None), k
+        if x is not None:
+            np.testing.assert_allclose(x, y, rtol=rtol, atol=atol, err_msg=k)
+
+
+@pytest.fixture(scope="module")
+def trial_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("batch") / "trials"
+    d.mkdir()
+    for tr in simulate_many(3, seed=11, noise="medium", rate=25.0):
+        save_trial(d / f"{tr.name}.npz", tr)
+    (d / "zz_broken.npz").write_bytes(b"PK\x03\x04 truncated")
+    return d
+
+
+@pytest.fixture(scope="module")
+def batch_run(trial_dir):
+    out = trial_dir.parent / "out"
+    outcomes = run_batch([trial_dir], out, chunk=2, progress=False)
+    return out, outcomes
+
+
+def test_batch_writes_results_summary_and_isolates_a_broken_file(trial_dir, batch_run):
+    out, outcomes = batch_run
+    status = {o.name: o.status for o in outcomes}
+    assert status == {"sim_000": "ok", "sim_001": "ok", "sim_002": "ok", "zz_broken": "failed"}
+    broken = [o for o in outcomes if o.name == "zz_broken"][0]
+    assert "zz_broken.npz" in broken.error
+    rows = list(csv.DictReader((out / "summary.csv").open()))
+    assert [r["name"] for r in rows] == ["sim_000", "sim_001", "sim_002", "zz_broken"]
+    for r in rows[:3]:
+        assert r["status"] == "ok" and r["error"] == ""
+        tr = load_trial(trial_dir / f"{r['name']}.npz")
+        assert int(r["samples"]) == tr.n_samples
+        assert r["states_found"].startswith(str(json.loads((out / f"{r['name']}.json").read_text())["states"][0]))
+        assert 0.0 <= float(r["frame_accuracy"]) <= 1.0, r
+        assert float(r["time_s"]) > 0, r
+        res = json.loads((out / f"{r['name']}.json").read_text())
+        radius = res["properties"]["peg_radius"]
+        assert r["peg_radius"] == ("" if radius is None else f"{radius:.9g}"), r
+    assert sum(r["peg_radius"] != "" for r in rows[:3]) >= 2, rows
+    assert rows[3]["status"] == "failed" and "zz_broken.npz" in rows[3]["error"]
+    assert not [p for p in out.iterdir() if p.suffix == ".tmp" or p.name.startswith(".")]
+
+
+def test_batch_results_equal_trial_by_trial_analysis(trial_dir, batch_run):
+    out, _ = batch_run
+    for name in ("sim_000", "sim_002"):
+        ref = analyze(load_trial(trial_dir / f"{name}.npz")).to_dict()
+        got = json.loads((out / f"{name}.json").read_text())
+        _same_result(got, ref)
+
+
+def test_resume_skips_valid_results_and_redoes_bad_ones(trial_dir, batch_run, tmp_path):
+    out, _ = batch_run
+    res = tmp_path / "out"
+    res.mkdir()
+    for name in ("sim_000", "sim_001"):
+        (res / f"{name}.json").write_text((out / f"{name}.json").read_text())
+    (res / "sim_001.json").write_text('{"states": [1, 2')  # a result cut off mid-write
+    outcomes = run_batch([trial_dir], res, chunk=2, resume=True, progress=False)
+    status = {o.name: o.status for o in outcomes}
+    assert status == {"sim_000": "resumed", "sim_001": "ok", "sim_002": "ok", "zz_broken": "failed"}
+    for name in ("sim_000", "sim_001", "sim_002"):
+        _same_result(json.loads((res / f"{name}.json").read_text()), json.loads((out / f"{name}.json").read_text()))
+    rows = {r["name"]: r for r in csv.DictReader((res / "summary.csv").open())}
+    assert rows["sim_000"]["status"] == "resumed" and rows["sim_000"]["peg_radius"]
+
+
+def test_valid_result_checks_length_and_labels(tmp_path):
+    p = tmp_path / "r.json"
+    p.write_text(json.dumps({"states": [1, 2, 2], "properties": {}}))
+    assert valid_result(p, 3) is not None
+    assert valid_result(p, 4) is None
+    p.write_text(json.dumps({"states": [1, 5, 2], "properties": {}}))
+    assert valid_result(p, 3) is None
+    assert valid_result(tmp_path / "missing.json", 3) is None
+
+
+def test_discover_errors_and_dedup(trial_dir, tmp_path):
+    files = discover([trial_dir, trial_dir / "sim_000.npz", str(trial_dir / "sim_*.npz")])
+    assert [f.name for f in files] == ["sim_000.npz", "sim_001.npz", "sim_002.npz", "zz_broken.npz"]
+    with pytest.raises(BatchError, match="matches no files"):
+        discover([str(tmp_path / "*.npz")])
+    with pytest.raises(BatchError, match="file not found"):
+        discover([tmp_path / "nope.npz"])
+    with pytest.raises(BatchError, match="no trial files"):
+        discover([tmp_path])
+
+
+def test_sigkill_then_resume_equals_uninterrupted_run(trial_dir, batch_run, tmp_path):
+    """Kill ``contactjax batch`` with SIGKILL after its first chunk, resume, compare.
+
+    Same ``--chunk`` as the uninterrupted run, so every trial runs in the same lock-step
+    group as there (resume regroups each bucket's remaining trials from its start)."""
+    ref, _ = batch_run
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "contactjax.cli", "batch", str(trial_dir), "--out", str(out), "--chunk", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 900  # a bound on a hung child, not a speed limit
+        while time.monotonic() < deadline and proc.poll() is None:
+            if (out / "summary.csv").is_file():  # written after each chunk's results
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    done_before = sorted(p.stem for p in out.glob("sim_*.json"))
+    assert 1 <= len(done_before) < 3
+    rc = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=900)
+    assert rc.returncode == 2, rc.stderr[-2000:]  # the broken file still fails, and says so
+    assert "zz_broken.npz" in rc.stderr
+    rows = {r["name"]: r for r in csv.DictReader((out / "summary.csv").open())}
+    for name in done_before:
+        assert rows[name]["status"] == "resumed"
+    for name in ("sim_000", "sim_001", "sim_002"):
+        _same_result(json.loads((out / f"{name}.json").read_text()), json.loads((ref / f"{name}.json").read_text()))
