@@ -166,6 +166,23 @@ def _dup_t(a):
     return t
 
 
+def _csv(text: str):
+    def build(path: Path) -> None:
+        path.write_text(text)
+
+    build.suffix = ".csv"
+    return build
+
+
+def _good_csv(n: int = T, scale: float = 1.0) -> str:
+    a = good_arrays(n)
+    a["position"] = a["position"] * scale
+    rows = ["t,x,y,z,qw,qx,qy,qz"]
+    for i in range(n):
+        rows.append(",".join(f"{v:.10g}" for v in (a["t"][i], *a["position"][i], *a["quaternion"][i])))
+    return "\n".join(rows) + "\n"
+
+
 #: (label, builder, extra CLI args); builders write one file at the path given
 CASES = [
     ("zero-byte file", _bytes(b""), []),
@@ -216,6 +233,15 @@ CASES = [
     ("good file, --window 0", _changed(), ["--window", "0"]),
     ("good file, --window -1", _changed(), ["--window", "-1"]),
     ("good file, --window nan", _changed(), ["--window", "nan"]),
+    ("CSV: empty file", _csv(""), []),
+    ("CSV: header only", _csv("t,x,y,z,qw,qx,qy,qz\n"), []),
+    ("CSV: missing column 'qz'", _csv(_good_csv().replace(",qz", ",quat_z")), []),
+    ("CSV: non-numeric cell", _csv(_good_csv().replace("\n0.05,", "\nabc,", 1)), []),
+    ("CSV: NaN cell in x", _csv("\n".join(
+        ln if i != 10 else ",".join(["nan" if j == 1 else c for j, c in enumerate(ln.split(","))])
+        for i, ln in enumerate(_good_csv().splitlines())) + "\n"), []),
+    ("CSV: truncated mid-row", _csv(_good_csv()[: len(_good_csv()) // 2]), []),
+    ("CSV: positions in millimetres (no --units mm)", _csv(_good_csv(scale=1000.0)), []),
 ]
 
 
@@ -236,7 +262,7 @@ def run(keep: Path | None = None) -> int:
     cmd = _command()
     rows, bad = [], 0
     for i, (label, build, extra) in enumerate(CASES):
-        path = base / f"case{i:02d}.npz"
+        path = base / f"case{i:02d}{getattr(build, 'suffix', '.npz')}"
         if build is not None:
             build(path)
         out = base / f"out{i:02d}"
