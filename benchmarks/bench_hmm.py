@@ -1,0 +1,377 @@
+#!/usr/bin/env python
+"""Benchmark HMM decoding: contactjax.hmm vs hmmlearn's C++ core vs dynamax.
+
+What it measures, in one run and on the same log emissions:
+
+- **Viterbi**: ours ``jax.jit(hmm.viterbi)`` (single sequence) and
+  ``jax.jit(hmm.batched_viterbi)`` (batch); hmmlearn ``_hmmc.viterbi`` (the C++
+  routine behind ``GaussianHMM.decode(algorithm="viterbi")``, fixed parameters, a
+  Python loop over the batch); dynamax ``hmm_posterior_mode`` under
+  ``jax.jit`` (single) and ``jax.jit(jax.vmap(...))`` (batch).
+- **Forward-backward** (log-likelihood + posteriors): ours ``jax.jit(hmm.posteriors)``
+  (vmapped for the batch); hmmlearn ``_hmmc.forward_log`` + ``_hmmc.backward_log``
+  (what ``GaussianHMM.predict_proba`` / ``score_samples`` run); dynamax
+  ``hmm_smoother`` (which also sums the two-slice marginals into a (K, K)
+  matrix: its ``compute_trans_probs`` flag cannot be turned off under jit).
+
+Models: the 4-state peg-in-hole chain (``task.transition_matrix("flexible")``,
+structural zero 2 -> 4) and the pipeline's min-duration-expanded chain
+(``task.expand_min_duration``, 4 x m sub-states, K = 48 for m = 12). Emissions:
+a sequence sampled from the chain with unit-variance Gaussian observations
+around state means, turned into log densities (every sub-state of a state shares
+its state's emission). Paths are asserted identical across the three; log
+likelihoods and posteriors within tolerance (printed).
+
+Timing: compile = first call minus the best steady call; steady = best of
+``--repeats`` calls (the machine is shared; best-of-k is the least disturbed).
+Ratios are from the same run. Run from the repository root::
+
+    python benchmarks/bench_hmm.py                       # ~3-6 min on 2 cores
+    python benchmarks/bench_hmm.py --quick --out hmm.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+import contactjax  # noqa: F401  (float64)
+import jax
+import jax.numpy as jnp
+
+from contactjax import hmm, task
+
+
+# --------------------------------------------------------------------------- models and data
+
+
+def make_model(m: int, dt: float = 0.04):
+    """(pi (K,), A (K, K), state_of (K,)) of the 4-state chain, min duration ``m`` steps (m=1: K=4)."""
+    A = task.transition_matrix("flexible", dt)
+    pi = task.initial_probabilities("flexible")
+    if m <= 1:
+        return pi, A, np.arange(4)
+    pi_x, A_x, state_of = task.expand_min_duration(pi, A, m)
+    return np.asarray(pi_x), np.asarray(A_x), np.asarray(state_of)
+
+
+def sample_log_emissions(rng, pi, A, state_of, T: int, B: int | None = None, sep: float = 1.5):
+    """Log emissions (T, K) (or (B, T, K)) of a chain sampled from (pi, A) with N(sep*state, 1) observations."""
+    shape = (T,) if B is None else (B, T)
+    n = int(np.prod(shape))
+    K = pi.shape[0]
+    cum = np.cumsum(A, axis=1)
+    z = np.empty(shape, np.int64).reshape(-1, T)
+    u = rng.random(z.shape)
+    z[:, 0] = np.searchsorted(np.cumsum(pi), rng.random(z.shape[0]))
+    for t in range(1, T):  # vectorised over the batch
+        z[:, t] = np.minimum((u[:, t, None] > cum[z[:, t - 1]]).sum(axis=1), K - 1)
+    s = state_of[z]
+    y = sep * s + rng.standard_normal(s.shape)
+    means = sep * state_of.astype(float)
+    le = -0.5 * (y[..., None] - means) ** 2 - 0.5 * np.log(2 * np.pi)
+    return le.reshape(*shape, K), n
+
+
+# --------------------------------------------------------------------------- timing
+
+
+def best_of(fn, repeats: int):
+    """(first call s, best steady s, all steady s, output) with jax outputs blocked on."""
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return first, min(ts), ts, out
+
+
+def machine_info():
+    try:
+        aff = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover
+        aff = os.cpu_count()
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:  # pragma: no cover
+        pass
+    try:
+        load = os.getloadavg()[0]
+    except OSError:  # pragma: no cover
+        load = float("nan")
+    vers = {"jax": jax.__version__, "numpy": np.__version__}
+    for mod in ("hmmlearn", "dynamax"):
+        try:
+            vers[mod] = __import__(mod).__version__
+        except Exception:  # pragma: no cover
+            vers[mod] = None
+    return dict(
+        platform=platform.platform(), cpu=cpu, cpu_count=os.cpu_count(), cpus_usable=aff,
+        load_avg_1min=load, python=platform.python_version(), devices=[str(d) for d in jax.devices()],
+        **vers,
+    )
+
+
+# --------------------------------------------------------------------------- the three implementations
+
+
+def ours_fns():
+    vit = jax.jit(hmm.viterbi)
+    bvit = jax.jit(hmm.batched_viterbi)
+    post = jax.jit(hmm.posteriors)
+    bpost = jax.jit(jax.vmap(hmm.posteriors, in_axes=(None, None, 0)))
+    return vit, bvit, post, bpost
+
+
+def dynamax_fns():
+    from dynamax.hidden_markov_model import hmm_posterior_mode, hmm_smoother
+
+    def sm(pi, A, le):
+        p = hmm_smoother(pi, A, le)  # (its compute_trans_probs flag is traced under jit: default)
+        return p.smoothed_probs, p.marginal_loglik
+
+    vit = jax.jit(hmm_posterior_mode)
+    bvit = jax.jit(jax.vmap(hmm_posterior_mode, in_axes=(None, None, 0)))
+    post = jax.jit(sm)
+    bpost = jax.jit(jax.vmap(sm, in_axes=(None, None, 0)))
+    return vit, bvit, post, bpost
+
+
+def hmmlearn_viterbi(pi, A, le):
+    from hmmlearn import _hmmc
+
+    if le.ndim == 2:
+        lp, path = _hmmc.viterbi(pi, A, le)
+        return path, lp
+    out = [_hmmc.viterbi(pi, A, x) for x in le]
+    return np.stack([o[1] for o in out]), np.array([o[0] for o in out])
+
+
+def hmmlearn_posteriors(pi, A, le):
+    from hmmlearn import _hmmc
+
+    def one(x):
+        lp, fwd = _hmmc.forward_log(pi, A, x)
+        bwd = _hmmc.backward_log(pi, A, x)
+        g = fwd + bwd - lp
+        return np.exp(g), lp
+
+    if le.ndim == 2:
+        return one(le)
+    out = [one(x) for x in le]
+    return np.stack([o[0] for o in out]), np.array([o[1] for o in out])
+
+
+# --------------------------------------------------------------------------- one case
+
+
+def run_case(name, pi, A, le, repeats, do_dynamax=True, do_fb=True, skip_slow_s=None):
+    """Time Viterbi (and forward-backward) for one (T, K) or (B, T, K) emission array."""
+    batch = le.ndim == 3
+    lpi = np.where(pi > 0, np.log(np.where(pi > 0, pi, 1.0)), -np.inf)
+    lA = np.where(A > 0, np.log(np.where(A > 0, A, 1.0)), -np.inf)
+    jle, jlpi, jlA, jpi, jA = (jnp.asarray(x) for x in (le, lpi, lA, pi, A))
+    o_vit, o_bvit, o_post, o_bpost = ours_fns()
+    row = dict(case=name, shape=list(le.shape))
+
+    # ---- Viterbi
+    f_ours = (lambda: o_bvit(jlpi, jlA, jle)) if batch else (lambda: o_vit(jlpi, jlA, jle))
+    c, t, ts, (p_ours, lp_ours) = best_of(f_ours, repeats)
+    row["viterbi_ours"] = dict(compile_s=c - t, steady_s=t, all_s=ts)
+    c, t, ts, (p_hl, lp_hl) = best_of(lambda: hmmlearn_viterbi(pi, A, le), repeats)
+    row["viterbi_hmmlearn"] = dict(compile_s=None, steady_s=t, all_s=ts)
+    p_ours, p_hl = np.asarray(p_ours), np.asarray(p_hl)
+    same_hl = bool(np.array_equal(p_ours, p_hl))
+    row["viterbi_paths_equal_hmmlearn"] = same_hl
+    row["viterbi_logp_maxdiff_hmmlearn"] = float(np.max(np.abs(np.asarray(lp_ours) - lp_hl)))
+    if do_dynamax:
+        d_vit, d_bvit, d_post, d_bpost = dynamax_fns()
+        f_d = (lambda: d_bvit(jpi, jA, jle)) if batch else (lambda: d_vit(jpi, jA, jle))
+        c, t, ts, p_dx = best_of(f_d, repeats)
+        row["viterbi_dynamax"] = dict(compile_s=c - t, steady_s=t, all_s=ts)
+        row["viterbi_paths_equal_dynamax"] = bool(np.array_equal(p_ours, np.asarray(p_dx)))
+
+    # ---- forward-backward
+    if do_fb:
+        f_ours = (lambda: o_bpost(jlpi, jlA, jle)) if batch else (lambda: o_post(jlpi, jlA, jle))
+        c, t, ts, (g_ours, ll_ours) = best_of(f_ours, repeats)
+        row["fb_ours"] = dict(compile_s=c - t, steady_s=t, all_s=ts)
+        c, t, ts, (g_hl, ll_hl) = best_of(lambda: hmmlearn_posteriors(pi, A, le), repeats)
+        row["fb_hmmlearn"] = dict(compile_s=None, steady_s=t, all_s=ts)
+        g_ours, ll_ours = np.asarray(g_ours), np.asarray(ll_ours)
+        row["fb_loglik_maxreldiff_hmmlearn"] = float(
+            np.max(np.abs(ll_ours - ll_hl) / np.maximum(np.abs(ll_hl), 1.0))
+        )
+        row["fb_post_maxabsdiff_hmmlearn"] = float(np.max(np.abs(g_ours - g_hl)))
+        if do_dynamax:
+            f_d = (lambda: d_bpost(jpi, jA, jle)) if batch else (lambda: d_post(jpi, jA, jle))
+            c, t, ts, (g_dx, ll_dx) = best_of(f_d, repeats)
+            row["fb_dynamax"] = dict(compile_s=c - t, steady_s=t, all_s=ts)
+            row["fb_loglik_maxreldiff_dynamax"] = float(
+                np.max(np.abs(ll_ours - np.asarray(ll_dx)) / np.maximum(np.abs(np.asarray(ll_dx)), 1.0))
+            )
+            row["fb_post_maxabsdiff_dynamax"] = float(np.max(np.abs(g_ours - np.asarray(g_dx))))
+    return row
+
+
+def check_row(row, ll_rtol=1e-9, post_atol=1e-6, post_atol_dynamax=1e-5):
+    """Problems (empty list = pass): paths identical, likelihoods/posteriors within tolerance.
+
+    dynamax filters in probability space with per-step normalisation, so its
+    posteriors carry ~1e-6 rounding for the 48-state chain; ours and hmmlearn's are
+    both log-space and agree to ~1e-12 for short sequences. Posterior tolerances
+    grow with T beyond 10^4 (x T / 10^4): the forward/backward log messages reach
+    |log p(y)| ~ T, and their rounding (ulp ~ eps T) accumulates over T steps.
+    """
+    T = row["shape"][-2]
+    grow = max(1.0, T / 1e4)
+    post_atol, post_atol_dynamax = post_atol * grow, post_atol_dynamax * grow
+    bad = []
+    for k in ("viterbi_paths_equal_hmmlearn", "viterbi_paths_equal_dynamax"):
+        if k in row and not row[k]:
+            bad.append(k)
+    for k, tol in (
+        ("fb_loglik_maxreldiff_hmmlearn", ll_rtol), ("fb_loglik_maxreldiff_dynamax", ll_rtol),
+        ("fb_post_maxabsdiff_hmmlearn", post_atol), ("fb_post_maxabsdiff_dynamax", post_atol_dynamax),
+    ):
+        if k in row and not row[k] <= tol:
+            bad.append(f"{k}={row[k]:.2e}")
+    return [f"{row['case']} K={row['shape'][-1]}: {b}" for b in bad]
+
+
+# --------------------------------------------------------------------------- table
+
+
+def fmt_s(x):
+    if x is None:
+        return "-"
+    return f"{x * 1e3:.2f} ms" if x < 1 else f"{x:.2f} s"
+
+
+def table(rows):
+    hdr = (
+        "| case | K | algorithm | ours | hmmlearn | dynamax | ours vs hmmlearn | ours vs dynamax "
+        "| ours compile | dynamax compile | paths equal / max diff |"
+    )
+    lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
+    for r in rows:
+        K = r["shape"][-1]
+        for alg in ("viterbi", "fb"):
+            o, h, d = r.get(f"{alg}_ours"), r.get(f"{alg}_hmmlearn"), r.get(f"{alg}_dynamax")
+            if o is None:
+                continue
+            rh = h["steady_s"] / o["steady_s"]
+            rd = d["steady_s"] / o["steady_s"] if d else None
+            if alg == "viterbi":
+                eq = "yes" if r["viterbi_paths_equal_hmmlearn"] else "NO"
+                if "viterbi_paths_equal_dynamax" in r:
+                    eq += "/" + ("yes" if r["viterbi_paths_equal_dynamax"] else "NO")
+            else:
+                eq = f"loglik {r['fb_loglik_maxreldiff_hmmlearn']:.0e}, post {r['fb_post_maxabsdiff_hmmlearn']:.0e}"
+            lines.append(
+                f"| {r['case']} | {K} | {'Viterbi' if alg == 'viterbi' else 'fwd-bwd'} | {fmt_s(o['steady_s'])} "
+                f"| {fmt_s(h['steady_s'])} | {fmt_s(d['steady_s'] if d else None)} | {rh:.1f}x "
+                f"| {'-' if rd is None else f'{rd:.1f}x'} | {fmt_s(o['compile_s'])} "
+                f"| {fmt_s(d['compile_s'] if d else None)} | {eq} |"
+            )
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- main
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--singles", default="1000,10000,100000,1000000", help="single-sequence lengths T (K=4)")
+    ap.add_argument("--singles-k48", default="1000,10000,100000", help="single-sequence lengths T for the K=48 chain")
+    ap.add_argument("--batch", default="1000x1500", help="batch BxT (both chains)")
+    ap.add_argument("--min-duration", type=int, default=12, help="sub-states per state of the expanded chain (K = 4 m)")
+    ap.add_argument("--repeats", type=int, default=3, help="steady calls per measurement (best of)")
+    ap.add_argument("--large", type=float, default=2e7, help="cases with at least this many emission entries run once")
+    ap.add_argument("--no-dynamax", action="store_true")
+    ap.add_argument("--no-fb", action="store_true", help="Viterbi only")
+    ap.add_argument("--quick", action="store_true", help="tiny sizes (smoke run)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", "--json", dest="out", default=None, help="write all figures to this JSON file")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.singles, args.singles_k48, args.batch, args.repeats = "200", "200", "8x100", 1
+    t_start = time.perf_counter()
+    mi = machine_info()
+    print("contactjax HMM benchmark")
+    print(f"- machine: {mi['platform']} | {mi['cpu']} | cpu_count={mi['cpu_count']} usable={mi['cpus_usable']} "
+          f"| 1-min load {mi['load_avg_1min']:.1f}")
+    print(f"- software: python {mi['python']}, jax {mi['jax']} ({', '.join(mi['devices'])}), "
+          f"hmmlearn {mi['hmmlearn']}, dynamax {mi['dynamax']}, numpy {mi['numpy']}")
+    rng = np.random.default_rng(args.seed)
+    rows = []
+    cases = []
+    for mdur, spec in ((1, args.singles), (args.min_duration, args.singles_k48)):
+        for T in [int(x) for x in spec.split(",") if x]:
+            cases.append((mdur, None, T))
+    Bb, Tb = (int(x) for x in args.batch.lower().split("x"))
+    for mdur in (1, args.min_duration):
+        cases.append((mdur, Bb, Tb))
+    for mdur, B, T in cases:
+        pi, A, state_of = make_model(mdur)
+        le, _ = sample_log_emissions(rng, pi, A, state_of, T, B)
+        name = f"single T={T:g}" if B is None else f"batch {B}x{T}"
+        t0 = time.perf_counter()
+        # large cases (hmmlearn's K=48 batch takes minutes per call): best of 1
+        reps = args.repeats if le.size < args.large else 1
+        row = run_case(name, pi, A, le, reps, do_dynamax=not args.no_dynamax, do_fb=not args.no_fb)
+        row["repeats"] = reps
+        row["min_duration"] = mdur
+        rows.append(row)
+        problems = check_row(row)
+        row["problems"] = problems
+        print(f"  {name} K={pi.shape[0]}: done in {time.perf_counter() - t0:.1f} s"
+              + (f"; FAILED: {problems}" if problems else ""), flush=True)
+        if args.out:  # after every case, so a long run that is stopped keeps what it measured
+            with open(args.out, "w") as f:
+                json.dump(dict(machine=mi, args=vars(args), rows=rows, partial=True), f, indent=1)
+    print()
+    print(table(rows))
+    print()
+    print("steady = best of", args.repeats, f"calls (1 for cases with >= {args.large:g} emission entries); compile = first call - best steady call. Paths: ours vs "
+          "hmmlearn / vs dynamax, asserted identical; fwd-bwd: max relative log-likelihood difference and max "
+          "absolute posterior difference vs hmmlearn (asserted <= 1e-9 / 1e-6; vs dynamax 1e-9 / 1e-5).")
+    bat = [r for r in rows if r["case"].startswith("batch")]
+    for r in bat:
+        o, h = r["viterbi_ours"]["steady_s"], r["viterbi_hmmlearn"]["steady_s"]
+        msg = f"- {r['case']} K={r['shape'][-1]} Viterbi: {h / o:.1f}x hmmlearn (target >= 10x)"
+        if "viterbi_dynamax" in r:
+            msg += f", {r['viterbi_dynamax']['steady_s'] / o:.1f}x dynamax (target >= 5x)"
+        B, T = r["shape"][0], r["shape"][1]
+        msg += f"; {B * T / o / 1e6:.1f} M samples/s"
+        print(msg)
+    total = time.perf_counter() - t_start
+    print(f"total wall time {total:.1f} s")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(dict(machine=mi, args=vars(args), rows=rows, total_wall_s=total), f, indent=1)
+        print(f"wrote {args.out}")
+    problems = [p for r in rows for p in r["problems"]]
+    if problems:
+        print("FAILED checks:\n  " + "\n  ".join(problems))
+        return 1
+    print("all checks passed (paths identical, likelihoods and posteriors within tolerance)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,46 @@
+"""Smoke test of the benchmark scripts' cores on tiny sizes, so the scripts cannot rot.
+
+``benchmarks/bench_hmm.py``: one single-sequence and one batched case, K = 4 and the
+min-duration-expanded chain (m = 2, K = 8), ours vs hmmlearn vs dynamax; the script's
+own check (identical Viterbi paths, log-likelihoods within 1e-9 relative, posteriors
+within 1e-6 / 1e-5) must pass and the markdown table must render. Timings are not
+checked.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import pathlib
+
+import numpy as np
+import pytest
+
+import contactjax  # noqa: F401  (float64)
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("m", [1, 2])
+def test_bench_hmm_core_agrees_with_references(m):
+    pytest.importorskip("hmmlearn")
+    pytest.importorskip("dynamax")
+    B = _load("bench_hmm")
+    rng = np.random.default_rng(m)
+    pi, A, state_of = B.make_model(m)
+    assert pi.shape[0] == 4 * m and np.allclose(A.sum(axis=1), 1.0)
+    rows = []
+    for batch in (None, 3):
+        le, _ = B.sample_log_emissions(rng, pi, A, state_of, 80, batch)
+        row = B.run_case("smoke", pi, A, le, repeats=1)
+        assert B.check_row(row) == []
+        assert row["viterbi_paths_equal_hmmlearn"] and row["viterbi_paths_equal_dynamax"]
+        rows.append(row)
+    table = B.table(rows)
+    assert table.count("\n") == 1 + 2 * len(rows)
