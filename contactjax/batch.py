@@ -180,6 +180,7 @@ def run_batch(
     progress: bool = True,
     diagnostics: bool = True,
     on_chunk: Callable[[list[TrialOutcome]], None] | None = None,
+    summary_name: str = "summary.csv",
 ) -> list[TrialOutcome]:
     """Analyse every trial found in ``inputs``; write ``<out_dir>/<stem>.json`` and ``summary.csv``.
 
@@ -193,6 +194,7 @@ def run_batch(
     - `chunk`: trials analysed together in lock step (at most; a bucket's last chunk is smaller).
     - `loader`: ``path -> Trial`` (default :func:`~contactjax.io.load_trial`).
     - `diagnostics`: keep per-sample diagnostics in the result files.
+    - `summary_name`: file name of the summary in ``out_dir`` (one per process in multi-host runs).
 
     **Returns:** one :class:`TrialOutcome` per input file, in input order. A trial that
     fails to load or analyse is reported with ``status="failed"`` and its error; the
@@ -209,7 +211,7 @@ def run_batch(
         raise BatchError(f"{out}: cannot create output folder ({e.strerror or e})") from None
     if chunk < 1:
         raise BatchError(f"chunk must be >= 1, got {chunk}")
-    summary_path = out / "summary.csv"
+    summary_path = out / summary_name
     rows: list[dict | None] = [None] * len(paths)
     outcomes: list[TrialOutcome | None] = [None] * len(paths)
     todo: dict[int, list[tuple[int, Path, Trial]]] = {}

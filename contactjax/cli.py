@@ -339,9 +339,13 @@ def cmd_batch(args) -> int:
             from .batch import discover
 
             inputs = discover(inputs)[jax.process_index() :: jax.process_count()]
+            summary = f"summary-{jax.process_index():03d}.csv" if jax.process_count() > 1 else "summary.csv"
+        else:
+            summary = "summary.csv"
         outcomes = run_batch(
             inputs, args.out, cfg, hmm=hmm, devices=devices, resume=args.resume, chunk=args.chunk,
             loader=partial(load_from_args, args=args), diagnostics=not args.no_diagnostics,
+            summary_name=summary,
         )
     except (BatchError, ValueError) as e:
         _error(f"error: {e}")
@@ -415,6 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="devices to shard the trial axis over (default: all local devices; on the CPU "
                    "this many host devices are created)")
     b.add_argument("--chunk", type=int, default=16, help="trials analysed together in lock step")
+    b.add_argument("--hmm", default=None, help="tuned HMM (JSON from `contactjax tune`) for the final passes")
     b.add_argument("--no-diagnostics", action="store_true", help="leave per-sample diagnostics out of the result files")
     b.add_argument("--distributed", action="store_true",
                    help="multi-host run: call jax.distributed.initialize() (configured by its environment "
