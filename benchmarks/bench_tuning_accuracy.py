@@ -72,6 +72,9 @@ def redecode_accuracy(model, trials, results):
     acc = []
     for tr, res in zip(trials, results):
         d = res.diagnostics
+        if "face_gap" not in d:  # "no contact" result: nothing for the final passes to decode
+            acc.append(metrics.frame_accuracy(tr.state, res.states))
+            continue
         dt = float(np.median(np.diff(d["analysis_t"])))
         path = hmm_model.decode(model, d["face_gap"], d["wall_gap"], d["tilt"], float(d["noise_scale"]), dt)
         states = (path + 1)[np.arange(len(tr.t)) // int(d["block"])]
@@ -105,6 +108,7 @@ def main(argv=None):
                     help="conditional_clean: label only trials the default analysis gets this right")
     ap.add_argument("--full", default="conditional,marginal,semi,em,conditional_clean,conditional_clean_reg",
                     help="models re-analysed end to end (comma list; others only re-decoded)")
+    ap.add_argument("--runs", default="", help="comma list of tuning runs to do (default: all)")
     ap.add_argument("--out", default="tuning_accuracy.json")
     ap.add_argument("--cache", default=None, help="folder to keep the default analyses in (reused when present)")
     args = ap.parse_args(argv)
@@ -154,6 +158,8 @@ def main(argv=None):
         "conditional_trans": (data_train, "conditional", {"trainable": ("init_logits", "trans_logits")}),
         "conditional_emis": (data_train, "conditional", {"trainable": ("means", "log_scales", "log_gap_scale")}),
     }
+    if args.runs:
+        runs = {k: v for k, v in runs.items() if k in args.runs.split(",")}
     models = {"default": m0}
     report = {"config": vars(args), "runs": {}}
     for name, (data, obj, kw) in runs.items():
