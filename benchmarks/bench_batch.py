@@ -58,7 +58,7 @@ from contactjax.simulate import SimConfig, simulate_trial  # noqa: E402
 def long_trial(duration: float, rate: float, seed: int, noise=(5e-5, 8.726646259971648e-4)):  # 0.05 mm, 0.05 deg
     """A simulated trial of exactly ``duration`` s: likely sequences repeated, then cropped."""
     rng = np.random.default_rng(seed)
-    reps = max(1, int(np.ceil(duration / 10.0)))
+    reps = max(1, int(np.ceil(duration / 6.0)) + 1)  # a 4-segment cycle lasts >= ~7 s
     seq = [1] + [2, 3, 4, 1] * reps
     cfg = SimConfig(rate=rate, noise_position=noise[0], noise_angle=noise[1], sequence=seq)
     tr = simulate_trial(rng, cfg, name=f"long_{seed:04d}")
