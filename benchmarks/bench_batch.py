@@ -49,7 +49,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from contactjax import analyze  # noqa: E402
-from contactjax.batch import run_batch  # noqa: E402
+from contactjax.batch import default_chunk, run_batch  # noqa: E402
 from contactjax.io import make_trial, save_trial  # noqa: E402
 from contactjax.lockstep import local_devices  # noqa: E402
 from contactjax.simulate import SimConfig, simulate_trial  # noqa: E402
@@ -98,10 +98,8 @@ def time_batch(folder: Path, out: Path, devices, chunk: int) -> float:
 LONG_CHILD = """
 import resource, sys, time, json
 import numpy as np
-sys.path.insert(0, {here!r})
-import bench_batch as bb
-from contactjax import analyze
-tr = bb.long_trial({duration}, {rate}, 7)
+from contactjax import analyze, load_trial
+tr = load_trial({path!r})
 rss_data = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 t0 = time.perf_counter()
 res = analyze(tr)
@@ -109,13 +107,17 @@ dt = time.perf_counter() - t0
 acc = float(np.mean(res.states == tr.state))
 print(json.dumps({{"samples": int(tr.t.shape[0]), "seconds": dt,
                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                  "rss_after_simulation_mb": rss_data / 1024, "raw_accuracy": acc,
+                  "rss_after_loading_mb": rss_data / 1024, "raw_accuracy": acc,
                   "timings": res.timings}}))
 """
 
 
-def run_long(samples: int, rate: float) -> dict:
-    code = LONG_CHILD.format(here=str(Path(__file__).parent), duration=samples / rate, rate=rate)
+def run_long(samples: int, rate: float, folder: Path) -> dict:
+    """Simulate here, analyse in a fresh process that only loads the NPZ, so its peak
+    resident memory is the analysis's (plus JAX itself), not the simulator's."""
+    path = folder / "long_trial.npz"
+    save_trial(path, long_trial(samples / rate, rate, 7))
+    code = LONG_CHILD.format(path=str(path))
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     if proc.returncode != 0:
         return {"error": proc.stderr[-2000:], "samples": samples}
@@ -130,7 +132,7 @@ def main(argv=None) -> int:
     ap.add_argument("--distinct", type=int, default=32, help="distinct simulated trials (the rest are noisy copies)")
     ap.add_argument("--baseline", type=int, default=4, help="trials in the plain analyze() loop baseline")
     ap.add_argument("--devices", type=int, default=None, help="devices to shard over (CPU: host devices)")
-    ap.add_argument("--chunk", type=int, default=16)
+    ap.add_argument("--chunk", type=int, default=None, help="lock-step chunk (default: run_batch's, 1 on the CPU)")
     ap.add_argument("--long", action="store_true", help="also time one long trial (subprocess, peak RSS)")
     ap.add_argument("--long-samples", type=int, default=1_000_000)
     ap.add_argument("--long-rate", type=float, default=1000.0)
@@ -142,7 +144,7 @@ def main(argv=None) -> int:
     info = {
         "machine": f"{platform.machine()} {os.cpu_count()} cpus, {platform.system()}",
         "jax": jax.__version__, "backend": jax.default_backend(), "devices": len(devices),
-        "trial": f"{args.duration:g} s at {args.rate:g} Hz", "chunk": args.chunk,
+        "trial": f"{args.duration:g} s at {args.rate:g} Hz", "chunk": args.chunk or default_chunk(devices),
     }
     print("# bench_batch:", json.dumps(info))
     report: dict = {"info": info, "rows": []}
@@ -154,15 +156,16 @@ def main(argv=None) -> int:
             trials = make_trials(n_max, args.duration, args.rate, args.distinct)
             print(f"simulated {n_max} trials in {time.perf_counter() - t0:.1f} s")
             # warm-up: compile every program a chunk of this bucket uses (full chunk and lone calls)
+            chunk = args.chunk or default_chunk(devices)
             warm = tmp / "warm"
-            write_trials(trials[: min(args.chunk, n_max)], warm)
+            write_trials(trials[: min(max(chunk, 2), n_max)], warm)
             t0 = time.perf_counter()
-            time_batch(warm, tmp / "warm_out", devices, args.chunk)
+            time_batch(warm, tmp / "warm_out", devices, chunk)
             t_first = time.perf_counter() - t0
-            t_again = time_batch(warm, tmp / "warm_out2", devices, args.chunk)
+            t_again = time_batch(warm, tmp / "warm_out2", devices, chunk)
             compile_s = max(t_first - t_again, 0.0)
             report["compile_s"] = compile_s
-            print(f"compile (first minus second run of {min(args.chunk, n_max)} trials): {compile_s:.1f} s")
+            print(f"compile (first minus second run of the warm-up trials): {compile_s:.1f} s")
             # baseline: analyze() one trial after another (its programs compiled first)
             nb = min(args.baseline, n_max)
             analyze(trials[0])
@@ -174,14 +177,14 @@ def main(argv=None) -> int:
             for n in sizes:
                 folder = tmp / f"n{n}"
                 write_trials(trials[:n], folder)
-                dt = time_batch(folder, tmp / f"out{n}", devices, args.chunk)
+                dt = time_batch(folder, tmp / f"out{n}", devices, chunk)
                 row = {"trials": n, "seconds": dt, "trials_per_s": n / dt, "s_per_trial": dt / n,
                        "speedup_vs_loop": base_per_trial / (dt / n)}
                 report["rows"].append(row)
                 print(f"  {n} trials: {dt:.1f} s", flush=True)
         if args.long:
             print(f"long trial: {args.long_samples} samples at {args.long_rate:g} Hz (subprocess) ...", flush=True)
-            report["long"] = run_long(args.long_samples, args.long_rate)
+            report["long"] = run_long(args.long_samples, args.long_rate, tmp)
 
     print()
     if report["rows"]:

@@ -175,7 +175,7 @@ def run_batch(
     hmm: Any = None,
     devices: Sequence[Any] | None = None,
     resume: bool = False,
-    chunk: int = 16,
+    chunk: int | None = None,
     loader: Callable[[Path], Trial] = load_trial,
     progress: bool = True,
     diagnostics: bool = True,
@@ -191,7 +191,8 @@ def run_batch(
     - `hmm`: optional tuned HMM passed to :func:`~contactjax.segment.analyze`.
     - `devices`: devices to shard each chunk's trial axis over (default: one device).
     - `resume`: skip trials whose result file exists and is valid (same sample count).
-    - `chunk`: trials analysed together in lock step (at most; a bucket's last chunk is smaller).
+    - `chunk`: trials analysed together in lock step (at most; a bucket's last chunk is
+      smaller). Default :func:`default_chunk`: 1 on the CPU, 16 on accelerators.
     - `loader`: ``path -> Trial`` (default :func:`~contactjax.io.load_trial`).
     - `diagnostics`: keep per-sample diagnostics in the result files.
     - `summary_name`: file name of the summary in ``out_dir`` (one per process in multi-host runs).
@@ -209,6 +210,8 @@ def run_batch(
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise BatchError(f"{out}: cannot create output folder ({e.strerror or e})") from None
+    if chunk is None:
+        chunk = default_chunk(devices)
     if chunk < 1:
         raise BatchError(f"chunk must be >= 1, got {chunk}")
     summary_path = out / summary_name
@@ -271,6 +274,22 @@ def run_batch(
     bar.close()
     write_summary(summary_path, [r for r in rows if r is not None])
     return [o for o in outcomes if o is not None]
+
+
+def default_chunk(devices: Sequence[Any] | None = None) -> int:
+    """Trials per lock-step chunk: 1 on the CPU, 16 on GPUs/TPUs.
+
+    On the CPU the pipeline's kernels are compute-bound: a vmapped group costs about
+    the sum of its lanes (and lanes wait for the slowest LM in the group), so joining
+    trials buys nothing and every new group size compiles anew (measured in
+    ``benchmarks/bench_batch.py``). On an accelerator a lone trial leaves the device
+    mostly idle, and batching is what fills it.
+    """
+    import jax
+
+    dev = (list(devices) or [None])[0] if devices else jax.local_devices()[0]
+    platform = getattr(dev, "platform", "cpu")
+    return 1 if platform == "cpu" else 16
 
 
 def _job(trial: Trial, cfg: AnalysisConfig, hmm: Any):

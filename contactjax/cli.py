@@ -418,7 +418,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--devices", type=int, default=None,
                    help="devices to shard the trial axis over (default: all local devices; on the CPU "
                    "this many host devices are created)")
-    b.add_argument("--chunk", type=int, default=16, help="trials analysed together in lock step")
+    b.add_argument("--chunk", type=int, default=None,
+                   help="trials analysed together in lock step (default: 1 on the CPU, where batching "
+                   "does not pay, 16 on a GPU)")
     b.add_argument("--hmm", default=None, help="tuned HMM (JSON from `contactjax tune`) for the final passes")
     b.add_argument("--no-diagnostics", action="store_true", help="leave per-sample diagnostics out of the result files")
     b.add_argument("--distributed", action="store_true",

@@ -16,6 +16,12 @@ per-trial results are those of the single-trial pipeline; only the grouping
 are padded to powers of two so a bucket compiles a handful of programs, not
 one per group size, and a group of one runs the single-trial program itself.
 
+On the CPU this does not pay (the kernels are compute-bound, so a group costs the sum
+of its lanes; see ``benchmarks/bench_batch.py``), and XLA's CPU runtime has been seen to
+hang now and then while materialising the result of a large vmapped program run from a
+worker thread; :func:`contactjax.batch.default_chunk` therefore batches only on
+accelerators, and a chunk of one trial runs in the calling thread.
+
 Outside :meth:`Lockstep.run` a batchable kernel is a plain ``jax.jit`` function.
 """
 
@@ -105,6 +111,13 @@ class Lockstep:
         **Returns:** one entry per job, its return value or the exception it raised.
         """
         out: list[Any] = [None] * len(jobs)
+        if len(jobs) == 1:
+            # nothing to batch with: run in the calling thread, exactly as without Lockstep
+            try:
+                out[0] = jobs[0]()
+            except Exception as e:  # noqa: BLE001 - handed back to the caller per job
+                out[0] = e
+            return out
         with self._cond:
             self._active = len(jobs)
 
@@ -179,8 +192,9 @@ class Lockstep:
             # a lone call runs as the single-trial program (shares its compile cache)
             self.stats["groups"] += 1
             self.stats["lanes"] += 1
-            with jax.default_device(self.devices[0]):
-                return [reqs[0].jitted(*reqs[0].args, **dict(reqs[0].static))]
+            # no default_device context here: it is part of jit's cache key, so it
+            # would compile every kernel again instead of reusing analyze()'s programs
+            return [reqs[0].jitted(*reqs[0].args, **dict(reqs[0].static))]
         nd = len(self.devices)
         b = _next_pow2(n)
         b = ((b + nd - 1) // nd) * nd

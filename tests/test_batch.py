@@ -157,7 +157,7 @@ def trial_dir(tmp_path_factory):
 @pytest.fixture(scope="module")
 def batch_run(trial_dir):
     out = trial_dir.parent / "out"
-    outcomes = run_batch([trial_dir], out, chunk=2, progress=False)
+    outcomes = run_batch([trial_dir], out, progress=False)  # the CPU default: one trial at a time
     return out, outcomes
 
 
@@ -199,7 +199,7 @@ def test_resume_skips_valid_results_and_redoes_bad_ones(trial_dir, batch_run, tm
     for name in ("sim_000", "sim_001"):
         (res / f"{name}.json").write_text((out / f"{name}.json").read_text())
     (res / "sim_001.json").write_text('{"states": [1, 2')  # a result cut off mid-write
-    outcomes = run_batch([trial_dir], res, chunk=2, resume=True, progress=False)
+    outcomes = run_batch([trial_dir], res, resume=True, progress=False)
     status = {o.name: o.status for o in outcomes}
     assert status == {"sim_000": "resumed", "sim_001": "ok", "sim_002": "ok", "zz_broken": "failed"}
     for name in ("sim_000", "sim_001", "sim_002"):
@@ -232,11 +232,11 @@ def test_discover_errors_and_dedup(trial_dir, tmp_path):
 def test_sigkill_then_resume_equals_uninterrupted_run(trial_dir, batch_run, tmp_path):
     """Kill ``contactjax batch`` with SIGKILL after its first chunk, resume, compare.
 
-    Same ``--chunk`` as the uninterrupted run, so every trial runs in the same lock-step
-    group as there (resume regroups each bucket's remaining trials from its start)."""
+    Same (default) ``--chunk`` as the uninterrupted run, so every trial runs in the same
+    lock-step group as there (resume regroups each bucket's remaining trials from its start)."""
     ref, _ = batch_run
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "contactjax.cli", "batch", str(trial_dir), "--out", str(out), "--chunk", "2"]
+    cmd = [sys.executable, "-m", "contactjax.cli", "batch", str(trial_dir), "--out", str(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 900  # a bound on a hung child, not a speed limit
@@ -261,3 +261,13 @@ def test_sigkill_then_resume_equals_uninterrupted_run(trial_dir, batch_run, tmp_
         assert rows[name]["status"] == "resumed"
     for name in ("sim_000", "sim_001", "sim_002"):
         _same_result(json.loads((out / f"{name}.json").read_text()), json.loads((ref / f"{name}.json").read_text()))
+
+
+@pytest.mark.slow  # also run by: python benchmarks/bench_batch.py --chunk 16
+def test_lockstep_pipeline_in_chunks_of_two_equals_one_at_a_time(trial_dir, batch_run, tmp_path):
+    out, _ = batch_run
+    res = tmp_path / "chunked"
+    outcomes = run_batch([trial_dir], res, chunk=2, progress=False)
+    assert [o.status for o in outcomes] == ["ok", "ok", "ok", "failed"]
+    for name in ("sim_000", "sim_001", "sim_002"):
+        _same_result(json.loads((res / f"{name}.json").read_text()), json.loads((out / f"{name}.json").read_text()))
