@@ -464,11 +464,12 @@ def _host_devices(argv) -> None:
 
 
 def _compile_cache() -> None:
-    """Keep compiled programs on disk between runs (``$CONTACTJAX_CACHE_DIR``, default
-    ``~/.cache/contactjax/jax``; ``off`` disables), so a second run skips compilation."""
+    """Keep compiled programs on disk between runs when ``$CONTACTJAX_CACHE_DIR`` names a
+    folder, so a second run skips compilation. Off by default: JAX writes cache entries
+    in place, so a run killed mid-write can leave a truncated entry behind."""
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return  # the user configured JAX's cache directly
-    where = os.environ.get("CONTACTJAX_CACHE_DIR", str(Path.home() / ".cache" / "contactjax" / "jax"))
+    where = os.environ.get("CONTACTJAX_CACHE_DIR", "off")
     if where.strip().lower() in ("", "0", "off", "none", "false"):
         return
     import jax

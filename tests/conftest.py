@@ -1,17 +1,17 @@
 import os
-import tempfile
 
-import jax
+# XLA's CPU runtime has been seen to wedge (a computation's result never arrives) while
+# materialising vmapped window-fit results when Eigen runs multi-threaded; a known
+# upstream problem with vmapped graphs. Single-threaded Eigen avoids it; set before JAX
+# starts (subprocesses and notebook kernels inherit it).
+if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+# no on-disk compile cache in tests: JAX writes its entries in place, and the SIGKILL test
+# kills a process that may be writing one
+os.environ.setdefault("CONTACTJAX_CACHE_DIR", "off")
 
-import contactjax  # noqa: F401  (enables float64)
+import jax  # noqa: E402
+
+import contactjax  # noqa: E402, F401  (enables float64)
 
 jax.config.update("jax_enable_x64", True)
-
-# Compiled programs go to a private on-disk cache for the whole run, written by this
-# process and read by the subprocesses and notebook kernels the tests start (they get
-# the folder through CONTACTJAX_CACHE_DIR, which the CLI reads), so a program the suite
-# compiled once is not compiled again in a child process.
-_CACHE = os.environ.setdefault("CONTACTJAX_CACHE_DIR", tempfile.mkdtemp(prefix="contactjax-test-cache-"))
-if _CACHE.strip().lower() not in ("", "0", "off", "none", "false"):
-    jax.config.update("jax_compilation_cache_dir", _CACHE)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

@@ -1,7 +1,7 @@
 """The notebooks in notebooks/ execute without errors (nbclient, kernel python3) and write their figures.
 
-Each runs in a fresh kernel in a temporary working directory; the kernels share JAX's persistent
-compilation cache with the rest of the test run (``CONTACTJAX_CACHE_DIR``, set by conftest.py).
+Each runs in a fresh kernel in a temporary working directory (with an on-disk compile cache only
+when ``CONTACTJAX_CACHE_DIR`` names a folder; conftest.py turns it off).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
 def _execute(name: str, workdir: Path, monkeypatch) -> "nbformat.NotebookNode":
     cache = os.environ.get("CONTACTJAX_CACHE_DIR")
-    if cache and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    if cache and cache.strip().lower() not in ("0", "off", "none", "false") and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", cache)  # inherited by the kernel
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
     client = nbclient.NotebookClient(nb, kernel_name="python3", timeout=None,
