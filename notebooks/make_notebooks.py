@@ -107,11 +107,12 @@ for tr in simulate_many(3, seed=0, noise="low", rate=25.0):
     save_trial(f"trials/{tr.name}.npz", tr)
     print(tr.name, tr.n_samples, "samples", tr.truth["sequence"])""",
     """md:## Batch re-analysis
-`run_batch` groups the trials by padded length, analyses each group in lock step (one
-`jit(vmap)` call per kernel for all trials of a chunk), writes one result JSON per trial
+`run_batch` groups the trials by padded length (a group shares compiled programs), analyses
+them (on a GPU in lock step: one `jit(vmap)` call per kernel for all trials of a chunk; on the
+CPU one trial at a time, where batching does not pay), writes one result JSON per trial
 atomically and `summary.csv` after every chunk. A trial that fails is reported, not fatal;
 `resume=True` skips finished trials.""",
-    """outcomes = run_batch(["trials"], "batch_default", AnalysisConfig(), chunk=3, progress=False)
+    """outcomes = run_batch(["trials"], "batch_default", AnalysisConfig(), progress=False)
 for o in outcomes:
     print(o.name, o.status, o.error)
 rows = load_summary("batch_default/summary.csv")
@@ -151,7 +152,7 @@ display(Image("tuning_loss.png"))""",
 or `contactjax batch --hmm tuned_hmm.json` on the command line). On real data, tune on some trials
 and judge on others; here the three trials are too few to split, and 15 epochs on them show the
 mechanics, not a better model (the accuracy may go either way by a few samples).""",
-    """run_batch(["trials"], "batch_tuned", AnalysisConfig(), hmm=model, chunk=3, progress=False)
+    """run_batch(["trials"], "batch_tuned", AnalysisConfig(), hmm=model, progress=False)
 tuned_rows = load_summary("batch_tuned/summary.csv")
 for a, b in zip(rows, tuned_rows):
     print(f"{a['name']}: default {100 * float(a['frame_accuracy']):.1f}%, tuned {100 * float(b['frame_accuracy']):.1f}%")""",

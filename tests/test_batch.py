@@ -66,7 +66,7 @@ def _job(seed, m):
     return run
 
 
-def test_lockstep_matches_direct_calls_and_isolates_failures():
+def _lockstep_check():
     sizes = [30, 30, 30, 30, 45, 45, 30]
     direct = []
     for s, m in enumerate(sizes):
@@ -85,6 +85,16 @@ def test_lockstep_matches_direct_calls_and_isolates_failures():
     # calls were grouped: 7 jobs x 2 kernel calls in far fewer groups, split by shape and static args
     assert ex.stats["lanes"] == 2 * len(sizes) - 1 or ex.stats["lanes"] == 2 * len(sizes)
     assert ex.stats["groups"] <= 6
+    print("LOCKSTEP OK")
+
+
+def test_lockstep_matches_direct_calls_and_isolates_failures():
+    """In a child process: JAX driven from several Python threads at once stays out of the
+    test run's own process (XLA's CPU client was seen to wedge later in such a process)."""
+    code = f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import test_batch as tb; tb._lockstep_check()"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "LOCKSTEP OK" in proc.stdout
 
 
 def test_lockstep_outside_a_batch_is_plain_jit():
