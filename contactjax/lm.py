@@ -52,10 +52,12 @@ def condition_number(jac: Float[Array, "M P"]) -> Float[Array, ""]:
     norms = jnp.linalg.norm(jac, axis=0)
     ok = norms > 0
     js = jac / jnp.where(ok, norms, 1.0)
-    # QR first: the singular values of the small (P, P) factor are those of ``js``, and
-    # LAPACK's SVD of a tall (M, P) matrix takes M x M scratch space on the CPU
-    # (60 GB for the pooled fit of a 2e5-sample trial); QR needs O(M P)
-    r = jnp.linalg.qr(js, mode="r") if jac.shape[0] > jac.shape[1] else js
+    # tall Jacobians (pooled fits) go through QR first: the singular values of the small
+    # (P, P) factor are those of ``js``, and LAPACK's SVD of a tall (M, P) matrix takes
+    # M x M scratch space on the CPU (60 GB for the pooled fit of a 2e5-sample trial).
+    # Window-sized problems keep the plain SVD: batched QR under vmap coincided with XLA
+    # CPU executions that never completed (see benchmarks/README.md).
+    r = jnp.linalg.qr(js, mode="r") if jac.shape[0] > 512 else js
     s = jnp.linalg.svd(r, compute_uv=False)
     smin = s[-1]
     # fewer rows than columns: the missing singular values are zero
