@@ -101,7 +101,7 @@ def cmd_analyze(args) -> int:
     try:
         hmm = _load_hmm_arg(args.hmm)
     except ValueError as e:
-        _say(f"error: {e}")
+        _error(f"error: {e}")
         return 2
     task_spec = None
     if getattr(args, "task", None):
@@ -112,12 +112,12 @@ def cmd_analyze(args) -> int:
         try:
             task_spec = load_task(args.task)
         except TaskFileError as e:
-            _say(f"error: {e}")
+            _error(f"error: {e}")
             return 2
         if task_spec.engine == "peg_in_hole":
             cfg = task_spec.analysis_config()
         elif hmm is not None:
-            _say(f"error: --hmm tunes the built-in peg-in-hole HMM; {args.task} uses the generic engine")
+            _error(f"error: --hmm tunes the built-in peg-in-hole HMM; {args.task} uses the generic engine")
             return 2
     failures = 0
     for path in _progress(paths, len(paths), "analyze"):
@@ -160,17 +160,6 @@ def _runs(states):
     return segments(states)
 
 
-def _say(msg) -> None:
-    """One line on stderr, on its own line even under a progress bar."""
-    line = " ".join(str(msg).split())
-    try:
-        from tqdm import tqdm
-
-        tqdm.write(line, file=sys.stderr)
-    except ImportError:  # pragma: no cover - tqdm is a dependency
-        print(line, file=sys.stderr)
-
-
 def _load_hmm_arg(path):
     """The ``--hmm FILE`` model, or None; raises ValueError with the file's problem."""
     if not path:
@@ -191,23 +180,23 @@ def cmd_tune(args) -> int:
 
     out = Path(args.out)
     if out.suffix.lower() != ".json":
-        _say(f"error: --out {out}: must end in .json")
+        _error(f"error: --out {out}: must end in .json")
         return 2
     if args.epochs < 1:
-        _say(f"error: --epochs {args.epochs}: must be >= 1")
+        _error(f"error: --epochs {args.epochs}: must be >= 1")
         return 2
     if not args.lr > 0:
-        _say(f"error: --lr {args.lr}: must be > 0")
+        _error(f"error: --lr {args.lr}: must be > 0")
         return 2
     paths = _expand(args.trials)
     if not paths:
-        _say("contactjax tune: no trial files matched")
+        _error("contactjax tune: no trial files matched")
         return 2
     try:
         cfg = AnalysisConfig(preset=args.preset)
         start = _load_hmm_arg(args.start) or hmm_model.default_hmm(args.preset, cfg.mean_duration, cfg.min_duration)
     except ValueError as e:
-        _say(f"error: {e}")
+        _error(f"error: {e}")
         return 2
     trials, results, failures = [], [], 0
     for path in _progress(paths, len(paths), "analyze"):
@@ -215,11 +204,11 @@ def cmd_tune(args) -> int:
             trial = load_from_args(path, args)
             res = analyze(trial, cfg)
         except (TrialError, AnalysisError) as e:
-            _say(f"error: {e}")
+            _error(f"error: {e}")
             failures += 1
             continue
         except Exception as e:  # noqa: BLE001 - one trial's failure must not stop the others
-            _say(f"error: {path}: analysis failed: {type(e).__name__}: {e}")
+            _error(f"error: {path}: analysis failed: {type(e).__name__}: {e}")
             failures += 1
             continue
         trials.append(trial)
@@ -229,16 +218,16 @@ def cmd_tune(args) -> int:
         try:
             data = tune.features_from_results(trials, results) if results else None
         except ValueError as e:
-            _say(f"error: {e}")
+            _error(f"error: {e}")
             return 2
     for w in caught:
-        _say(f"warning: {w.message}")
+        _error(f"warning: {w.message}")
     if data is None:
-        _say("error: no trial could be analysed, nothing to tune on")
+        _error("error: no trial could be analysed, nothing to tune on")
         return 2
     n_lab = int(sum(bool(v) for v in data.labelled))
     if args.objective in ("conditional", "semi") and n_lab == 0:
-        _say(f"error: --objective {args.objective} needs labelled trials (a 'state' key); none of {data.n_trials} has one")
+        _error(f"error: --objective {args.objective} needs labelled trials (a 'state' key); none of {data.n_trials} has one")
         return 2
     print(f"tuning on {data.n_trials} trials ({data.n_samples} analysis samples, {n_lab} labelled), "
           f"objective {args.objective}, {args.epochs} epochs")
@@ -259,24 +248,24 @@ def cmd_tune(args) -> int:
         try:
             model, hist = tune.fit(start, data, args.objective, epochs=args.epochs, lr=args.lr, callback=progress)
         except ValueError as e:
-            _say(f"error: {e}")
+            _error(f"error: {e}")
             return 2
         finally:
             if bar is not None:
                 bar.close()
     for w in caught:
-        _say(f"warning: {w.message}")
+        _error(f"warning: {w.message}")
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         hmm_model.save_hmm(out, model)
         png = out.with_name(out.stem + ".convergence.png")
         _convergence_plot(png, hist, args.objective, data)
     except OSError as e:
-        _say(f"error: --out {out}: cannot write ({e.strerror or e})")
+        _error(f"error: --out {out}: cannot write ({e.strerror or e})")
         return 2
     print(f"wrote {out} and {png}: loss {hist[0]:.6g} -> {hist[-1]:.6g}")
     if failures:
-        _say(f"{failures} of {len(paths)} trials could not be analysed and were left out")
+        _error(f"{failures} of {len(paths)} trials could not be analysed and were left out")
     return 0
 
 
