@@ -129,6 +129,13 @@ def machine_info():
 # --------------------------------------------------------------------------- the three implementations
 
 
+def ours_structured_fns(m: int):
+    """Ours for the duration-expanded chain: the structured decoder on the 4-state model."""
+    vit = jax.jit(lambda li, lt, le: hmm.viterbi_min_duration(li, lt, le, m, substates=True))
+    bvit = jax.jit(lambda li, lt, le: hmm.batched_viterbi_min_duration(li, lt, le, m, substates=True))
+    return vit, bvit
+
+
 def ours_fns():
     vit = jax.jit(hmm.viterbi)
     bvit = jax.jit(hmm.batched_viterbi)
@@ -179,8 +186,14 @@ def hmmlearn_posteriors(pi, A, le):
 # --------------------------------------------------------------------------- one case
 
 
-def run_case(name, pi, A, le, repeats, do_dynamax=True, do_fb=True, skip_slow_s=None):
-    """Time Viterbi (and forward-backward) for one (T, K) or (B, T, K) emission array."""
+def run_case(name, pi, A, le, repeats, do_dynamax=True, do_fb=True, skip_slow_s=None, base=None):
+    """Time Viterbi (and forward-backward) for one (T, K) or (B, T, K) emission array.
+
+    ``base = (pi4, A4, m)``: the chain is ``task.expand_min_duration(pi4, A4, m)``;
+    then ours is also timed with the structured decoder
+    (``hmm.viterbi_min_duration`` on the 4-state model and per-state emissions),
+    its sub-state paths compared with hmmlearn's.
+    """
     batch = le.ndim == 3
     lpi = np.where(pi > 0, np.log(np.where(pi > 0, pi, 1.0)), -np.inf)
     lA = np.where(A > 0, np.log(np.where(A > 0, A, 1.0)), -np.inf)
@@ -198,6 +211,16 @@ def run_case(name, pi, A, le, repeats, do_dynamax=True, do_fb=True, skip_slow_s=
     same_hl = bool(np.array_equal(p_ours, p_hl))
     row["viterbi_paths_equal_hmmlearn"] = same_hl
     row["viterbi_logp_maxdiff_hmmlearn"] = float(np.max(np.abs(np.asarray(lp_ours) - lp_hl)))
+    if base is not None:
+        pi4, A4, m = base
+        s_vit, s_bvit = ours_structured_fns(m)
+        jle4 = jnp.asarray(le[..., ::m])  # every sub-state carries its state's emission
+        jlpi4, jlA4 = jnp.asarray(task.safe_log(pi4)), jnp.asarray(task.safe_log(A4))
+        f_s = (lambda: s_bvit(jlpi4, jlA4, jle4)) if batch else (lambda: s_vit(jlpi4, jlA4, jle4))
+        c, t, ts, (p_s, lp_s) = best_of(f_s, repeats)
+        row["viterbi_structured"] = dict(compile_s=c - t, steady_s=t, all_s=ts)
+        row["viterbi_structured_paths_equal_hmmlearn"] = bool(np.array_equal(np.asarray(p_s), p_hl))
+        row["viterbi_structured_logp_maxdiff_hmmlearn"] = float(np.max(np.abs(np.asarray(lp_s) - lp_hl)))
     if do_dynamax:
         d_vit, d_bvit, d_post, d_bpost = dynamax_fns()
         f_d = (lambda: d_bvit(jpi, jA, jle)) if batch else (lambda: d_vit(jpi, jA, jle))
@@ -241,7 +264,8 @@ def check_row(row, ll_rtol=1e-9, post_atol=1e-6, post_atol_dynamax=1e-5):
     grow = max(1.0, T / 1e4)
     post_atol, post_atol_dynamax = post_atol * grow, post_atol_dynamax * grow
     bad = []
-    for k in ("viterbi_paths_equal_hmmlearn", "viterbi_paths_equal_dynamax"):
+    for k in ("viterbi_paths_equal_hmmlearn", "viterbi_paths_equal_dynamax",
+              "viterbi_structured_paths_equal_hmmlearn"):
         if k in row and not row[k]:
             bad.append(k)
     for k, tol in (
@@ -262,6 +286,9 @@ def fmt_s(x):
     return f"{x * 1e3:.2f} ms" if x < 1 else f"{x:.2f} s"
 
 
+ALG_NAMES = {"viterbi": "Viterbi", "structured": "Viterbi, structured chain", "fb": "fwd-bwd"}
+
+
 def table(rows):
     hdr = (
         "| case | K | algorithm | ours | hmmlearn | dynamax | ours vs hmmlearn | ours vs dynamax "
@@ -270,8 +297,11 @@ def table(rows):
     lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
     for r in rows:
         K = r["shape"][-1]
-        for alg in ("viterbi", "fb"):
-            o, h, d = r.get(f"{alg}_ours"), r.get(f"{alg}_hmmlearn"), r.get(f"{alg}_dynamax")
+        for alg in ("viterbi", "structured", "fb"):
+            if alg == "structured":
+                o, h, d = r.get("viterbi_structured"), r.get("viterbi_hmmlearn"), r.get("viterbi_dynamax")
+            else:
+                o, h, d = r.get(f"{alg}_ours"), r.get(f"{alg}_hmmlearn"), r.get(f"{alg}_dynamax")
             if o is None:
                 continue
             rh = h["steady_s"] / o["steady_s"]
@@ -280,10 +310,12 @@ def table(rows):
                 eq = "yes" if r["viterbi_paths_equal_hmmlearn"] else "NO"
                 if "viterbi_paths_equal_dynamax" in r:
                     eq += "/" + ("yes" if r["viterbi_paths_equal_dynamax"] else "NO")
+            elif alg == "structured":
+                eq = ("yes" if r["viterbi_structured_paths_equal_hmmlearn"] else "NO") + " (sub-states, vs hmmlearn)"
             else:
                 eq = f"loglik {r['fb_loglik_maxreldiff_hmmlearn']:.0e}, post {r['fb_post_maxabsdiff_hmmlearn']:.0e}"
             lines.append(
-                f"| {r['case']} | {K} | {'Viterbi' if alg == 'viterbi' else 'fwd-bwd'} | {fmt_s(o['steady_s'])} "
+                f"| {r['case']} | {K} | {ALG_NAMES[alg]} | {fmt_s(o['steady_s'])} "
                 f"| {fmt_s(h['steady_s'])} | {fmt_s(d['steady_s'] if d else None)} | {rh:.1f}x "
                 f"| {'-' if rd is None else f'{rd:.1f}x'} | {fmt_s(o['compile_s'])} "
                 f"| {fmt_s(d['compile_s'] if d else None)} | {eq} |"
@@ -333,7 +365,10 @@ def main(argv=None):
         t0 = time.perf_counter()
         # large cases (hmmlearn's K=48 batch takes minutes per call): best of 1
         reps = args.repeats if le.size < args.large else 1
-        row = run_case(name, pi, A, le, reps, do_dynamax=not args.no_dynamax, do_fb=not args.no_fb)
+        base = None
+        if mdur > 1:
+            base = (task.initial_probabilities("flexible"), task.transition_matrix("flexible", 0.04), mdur)
+        row = run_case(name, pi, A, le, reps, do_dynamax=not args.no_dynamax, do_fb=not args.no_fb, base=base)
         row["repeats"] = reps
         row["min_duration"] = mdur
         rows.append(row)
@@ -359,6 +394,12 @@ def main(argv=None):
         B, T = r["shape"][0], r["shape"][1]
         msg += f"; {B * T / o / 1e6:.1f} M samples/s"
         print(msg)
+        if "viterbi_structured" in r:
+            o = r["viterbi_structured"]["steady_s"]
+            msg = f"- {r['case']} K={r['shape'][-1]} Viterbi, structured min-duration decoder: {h / o:.1f}x hmmlearn"
+            if "viterbi_dynamax" in r:
+                msg += f", {r['viterbi_dynamax']['steady_s'] / o:.1f}x dynamax"
+            print(msg + f"; {B * T / o / 1e6:.1f} M samples/s")
     total = time.perf_counter() - t_start
     print(f"total wall time {total:.1f} s")
     if args.out:

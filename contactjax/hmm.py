@@ -56,6 +56,8 @@ __all__ = [
     "observable_mask",
     "gaussian_log_emissions",
     "batched_viterbi",
+    "batched_viterbi_min_duration",
+    "viterbi_min_duration",
     "batched_log_likelihood",
 ]
 
@@ -555,6 +557,58 @@ def _prepare_batch(log_emis, mask, lengths, fn: str):
     return log_emis, mask, lengths, in_axes
 
 
+#: Trials per block of the batched Viterbi: a block's back-pointers (T x block x K
+#: int8) stay in cache and are reused block after block instead of one fresh
+#: (T, B, K) buffer (its page faults cost more than the recursion at K = 4).
+VITERBI_BLOCK = 128
+
+
+def _max_step(delta, log_trans, bp_dtype):
+    """One max-product step over a (b, K) block: ``(max_i delta[:, i] + A[i, :], argmax_i)``.
+
+    A compare/select chain over the (static) predecessor index: ties go to the
+    lower index, as ``argmax``; elementwise code that XLA fuses into one loop.
+    """
+    K = log_trans.shape[0]
+    best = delta[:, 0:1] + log_trans[0][None, :]
+    arg = jnp.zeros(best.shape, bp_dtype)
+    for i in range(1, K):
+        s = delta[:, i : i + 1] + log_trans[i][None, :]
+        better = s > best
+        best = jnp.where(better, s, best)
+        arg = jnp.where(better, jnp.asarray(i, bp_dtype), arg)
+    return best, arg
+
+
+def _batch_blocks(fn, arrays, B: int, block: int):
+    """Apply ``fn`` to batch blocks of ``block`` trials (``lax.map``); pads B up and crops."""
+    nb = -(-B // block)
+    pad = nb * block - B
+
+    def padded(x):
+        x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)], axis=0) if pad else x
+        return x.reshape((nb, block) + x.shape[1:])
+
+    out = jax.lax.map(fn, tuple(padded(a) for a in arrays))
+    return jax.tree_util.tree_map(lambda y: y.reshape((nb * block,) + y.shape[2:])[:B], out)
+
+
+def _batch_emissions(log_init, log_trans, log_emis, mask, lengths, fn):
+    """Batched twin of `_prepare`: (log_init, log_trans, emis (B, T, K), valid (B, T))."""
+    log_emis, mask, lengths, _ = _prepare_batch(log_emis, mask, lengths, fn)
+    B, T, K = log_emis.shape
+    # validates log_init / log_trans against K (one row is enough)
+    log_init, log_trans, _, _, _, _, _ = _prepare(log_init, log_trans, log_emis[0], None, None, fn)
+    log_emis = log_emis.astype(log_init.dtype)
+    if lengths is None:
+        valid = jnp.ones((B, T), bool)
+    else:
+        valid = jnp.arange(T)[None, :] < jnp.clip(lengths, 1, T)[:, None]
+    observed = valid if mask is None else valid & mask.astype(bool)
+    emis = jnp.where(observed[:, :, None], log_emis, jnp.zeros((), log_emis.dtype))
+    return log_init, log_trans, emis, valid
+
+
 def batched_viterbi(
     log_init: Float[ArrayLike, " K"],
     log_trans: Float[ArrayLike, "K K"],
@@ -562,7 +616,12 @@ def batched_viterbi(
     mask: Bool[ArrayLike, "B T"] | None = None,
     lengths: Int[ArrayLike, " B"] | None = None,
 ) -> tuple[Int[Array, "B T"], Float[Array, " B"]]:
-    """`viterbi` vmapped over a batch of trials sharing `log_init`/`log_trans`.
+    """`viterbi` for a batch of trials sharing `log_init`/`log_trans`.
+
+    Same answer as `jax.vmap(viterbi)` (same additions in the same order, ties
+    to the lower index), computed faster: time-major over blocks of
+    `VITERBI_BLOCK` trials, the max over predecessors as a compare/select chain,
+    int8 back-pointers (K <= 127).
 
     **Arguments:**
 
@@ -578,8 +637,183 @@ def batched_viterbi(
     A tuple `(paths, log_probs)` of shapes `(B, T)` (int32) and `(B,)`, each
     row as `viterbi` would return for that trial.
     """
-    log_emis, mask, lengths, in_axes = _prepare_batch(log_emis, mask, lengths, "batched_viterbi")
-    return jax.vmap(viterbi, in_axes=in_axes)(log_init, log_trans, log_emis, mask, lengths)
+    log_init, log_trans, emis, valid = _batch_emissions(
+        log_init, log_trans, log_emis, mask, lengths, "batched_viterbi"
+    )
+    B, T, K = emis.shape
+    if K > 127:
+        return jax.vmap(viterbi, in_axes=(None, None, 0, None, 0))(
+            log_init, log_trans, emis, None, jnp.sum(valid, axis=1)
+        )
+    bp_dtype = jnp.int8
+
+    def block(args):
+        e, v = args  # (b, T, K), (b, T)
+        e = jnp.swapaxes(e, 0, 1)  # time-major: each step reads one (b, K) slab
+        v = jnp.swapaxes(v, 0, 1)
+        identity = jnp.broadcast_to(jnp.arange(K, dtype=bp_dtype), e.shape[1:])
+
+        def fwd(delta, inp):
+            e_t, v_t = inp
+            best, arg = _max_step(delta, log_trans, bp_dtype)
+            vt = v_t[:, None]
+            return jnp.where(vt, best + e_t, delta), jnp.where(vt, arg, identity)
+
+        delta_last, bps = jax.lax.scan(fwd, log_init[None, :] + e[0], (e[1:], v[1:]))
+        last = jnp.argmax(delta_last, axis=1).astype(jnp.int32)
+
+        def back(s, bp):
+            prev = jnp.take_along_axis(bp, s[:, None], axis=1)[:, 0].astype(jnp.int32)
+            return prev, prev
+
+        _, prev = jax.lax.scan(back, last, bps, reverse=True)
+        path = jnp.concatenate([prev, last[None]], axis=0)
+        return jnp.swapaxes(path, 0, 1), jnp.max(delta_last, axis=1)
+
+    return _batch_blocks(block, (emis, valid), B, min(VITERBI_BLOCK, B))
+
+
+def _min_duration_core(log_init, log_trans, emis, valid, m: int):
+    """Structured Viterbi of the duration-expanded chain over one (b, T, K) block.
+
+    The chain of :func:`contactjax.task.expand_min_duration`: state ``k`` has
+    sub-states ``(k, 0) .. (k, m-1)``; ``(k, j) -> (k, j+1)`` with probability 1,
+    only ``(k, m-1)`` stays (``A[k, k]``) or leaves into ``(l, 0)`` (``A[k, l]``),
+    and the trial starts in a last sub-state. Per step O(K m + K^2) instead of
+    the dense chain's O(K^2 m^2), with the dense recursion's additions (adding
+    ``log 1 = 0`` is exact) and tie order (lower expanded index first), so the
+    path is the dense one.
+
+    **Returns:** ``(sub-state paths (b, T) as k * m + j, log_probs (b,))``.
+    """
+    b, T, K = emis.shape
+    dtype = emis.dtype
+    e = jnp.swapaxes(emis, 0, 1)
+    v = jnp.swapaxes(valid, 0, 1)
+    neg = jnp.asarray(-jnp.inf, dtype)
+    # delta (b, K, m); the trial starts in the last sub-states
+    delta0 = jnp.full((b, K, m), neg).at[:, :, m - 1].set(log_init[None, :] + e[0])
+    diag = jnp.diagonal(log_trans)
+
+    def fwd(delta, inp):
+        e_t, v_t = inp
+        last = delta[:, :, m - 1]
+        # entry into (k, 0) from the last sub-state of l != k, l ascending
+        entry, earg = [], []
+        for k in range(K):
+            src = [l for l in range(K) if l != k]
+            best = last[:, src[0]] + log_trans[src[0], k]
+            arg = jnp.full((b,), src[0], jnp.int8)
+            for l in src[1:]:
+                s = last[:, l] + log_trans[l, k]
+                better = s > best
+                best = jnp.where(better, s, best)
+                arg = jnp.where(better, jnp.int8(l), arg)
+            entry.append(best)
+            earg.append(arg)
+        entry = jnp.stack(entry, axis=1)
+        earg = jnp.stack(earg, axis=1)
+        # last sub-state: from (k, m-2) (lower index: wins ties) or stay
+        stay_s = last + diag[None, :]
+        stay = stay_s > delta[:, :, m - 2]
+        new_last = jnp.where(stay, stay_s, delta[:, :, m - 2])
+        new = jnp.concatenate(
+            [entry[:, :, None], delta[:, :, : m - 2], new_last[:, :, None]], axis=2
+        ) + e_t[:, :, None]
+        vt = v_t[:, None]
+        return jnp.where(vt[:, :, None], new, delta), (earg, stay & vt)
+
+    delta_last, (eargs, stays) = jax.lax.scan(fwd, delta0, (e[1:], v[1:]))
+    flat = delta_last.reshape(b, K * m)
+    idx = jnp.argmax(flat, axis=1).astype(jnp.int32)
+    k0, j0 = idx // m, idx % m
+
+    def back(carry, inp):
+        k, j = carry
+        earg, stay, v_t = inp
+        ek = jnp.take_along_axis(earg, k[:, None], axis=1)[:, 0].astype(jnp.int32)
+        sk = jnp.take_along_axis(stay, k[:, None], axis=1)[:, 0]
+        pk = jnp.where(j == 0, ek, k)
+        pj = jnp.where(j == 0, m - 1, jnp.where(j == m - 1, jnp.where(sk, m - 1, m - 2), j - 1))
+        pk = jnp.where(v_t, pk, k)
+        pj = jnp.where(v_t, pj, j)
+        return (pk, pj), pk * m + pj
+
+    _, prev = jax.lax.scan(back, (k0, j0), (eargs, stays, v[1:]), reverse=True)
+    path = jnp.concatenate([prev, idx[None]], axis=0)
+    return jnp.swapaxes(path, 0, 1), jnp.max(flat, axis=1)
+
+
+def batched_viterbi_min_duration(
+    log_init: Float[ArrayLike, " K"],
+    log_trans: Float[ArrayLike, "K K"],
+    log_emis: Float[ArrayLike, "B T K"],
+    min_duration: int,
+    mask: Bool[ArrayLike, "B T"] | None = None,
+    lengths: Int[ArrayLike, " B"] | None = None,
+    substates: bool = False,
+) -> tuple[Int[Array, "B T"], Float[Array, " B"]]:
+    """Viterbi with a minimum duration of ``min_duration`` steps per state, for a batch.
+
+    Equals `batched_viterbi` on the chain of
+    :func:`contactjax.task.expand_min_duration` (``K * min_duration`` sub-states,
+    every sub-state with its state's emission), path mapped to states, but
+    exploits that chain's structure: O(K m + K^2) work per step instead of
+    O((K m)^2), so the pipeline's 48-sub-state decoder costs about as much as a
+    dense 7-state chain.
+
+    **Arguments:**
+
+    - `log_init`, `log_trans`: `(K,)` and `(K, K)` log probabilities of the
+      4-state (K-state) chain before expansion (`log_trans[k, k]` is the stay
+      probability of a state's last sub-state).
+    - `log_emis`: `(B, T, K)` log emission scores per state.
+    - `min_duration`: sub-states per state, `m >= 1` (static; `1` is plain Viterbi).
+    - `mask`, `lengths`: as `batched_viterbi`.
+    - `substates`: return the expanded path (`k * m + j`) instead of states.
+
+    **Returns:** `(paths (B, T) int32, log_probs (B,))`; `log_prob` is the
+    expanded chain's best joint log probability.
+    """
+    m = int(min_duration)
+    if m < 1:
+        raise ValueError(f"batched_viterbi_min_duration: min_duration must be >= 1, got {min_duration}.")
+    if m == 1:
+        return batched_viterbi(log_init, log_trans, log_emis, mask, lengths)
+    log_init, log_trans, emis, valid = _batch_emissions(
+        log_init, log_trans, log_emis, mask, lengths, "batched_viterbi_min_duration"
+    )
+    B, T, K = emis.shape
+    if K < 2 or K > 127:
+        raise ValueError(f"batched_viterbi_min_duration: need 2 <= K <= 127 states, got K = {K}.")
+
+    def block(args):
+        return _min_duration_core(log_init, log_trans, args[0], args[1], m)
+
+    paths, lps = _batch_blocks(block, (emis, valid), B, min(VITERBI_BLOCK, B))
+    return (paths if substates else paths // m), lps
+
+
+def viterbi_min_duration(
+    log_init: Float[ArrayLike, " K"],
+    log_trans: Float[ArrayLike, "K K"],
+    log_emis: Float[ArrayLike, "T K"],
+    min_duration: int,
+    mask: Bool[ArrayLike, " T"] | None = None,
+    length: _LengthLike = None,
+    substates: bool = False,
+) -> tuple[Int[Array, " T"], Float[Array, ""]]:
+    """`viterbi` with a minimum duration per state: see `batched_viterbi_min_duration`.
+
+    **Returns:** `(path (T,) int32 states (sub-states if `substates`), log_prob)`.
+    """
+    log_init, log_trans, emis, valid, length, T, K = _prepare(
+        log_init, log_trans, log_emis, mask, length, "viterbi_min_duration"
+    )
+    paths, lps = batched_viterbi_min_duration(
+        log_init, log_trans, emis[None], min_duration, None, length[None], substates
+    )
+    return paths[0], lps[0]
 
 
 def batched_log_likelihood(
