@@ -283,6 +283,8 @@ def check_row(row, ll_rtol=1e-9, post_atol=1e-6, post_atol_dynamax=1e-5):
 def fmt_s(x):
     if x is None:
         return "-"
+    if x < 0:  # compile = first - best call came out negative: timing noise on a shared machine
+        return "noise"
     return f"{x * 1e3:.2f} ms" if x < 1 else f"{x:.2f} s"
 
 
