@@ -27,7 +27,6 @@ from .estimate import (
     Poses,
     face_residuals,
     fit_face_windows,
-    grow_face_hypotheses,
     fit_hole_windows,
     hole_centre,
     bucket_size,
@@ -37,6 +36,7 @@ from .estimate import (
     sliding_min,
 )
 from .geometry import normal_from_angles, safe_sqrt, tangent_basis
+from .hypotheses import grow_face_hypotheses
 from .io import Trial, check_trial
 from .lm import levenberg_marquardt
 from .lockstep import batchable
@@ -684,6 +684,10 @@ def _window_dR(n, L, p, rot, mask):
     return jax.vmap(one)(n, L, p, rot, mask)
 
 
+#: unit normals (H, 3) of tilt coordinates (H, 2) about reference normals (H, 3)
+_normals_from_angles = batchable(jax.vmap(normal_from_angles))
+
+
 def _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, n_hyp=24):
     """Grow the best-fitting windows into whole-trial plane hypotheses and rank them.
 
@@ -717,12 +721,13 @@ def _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, n_hyp=24):
     thg, g = grow_face_hypotheses(jnp.asarray(hyp), jnp.asarray(n0), p, rot, jnp.asarray(valid), sigma0)
     thg, g = np.asarray(thg), np.asarray(g)
     a = poses.rot[:, :, 2]
+    normals_g = np.asarray(_normals_from_angles(jnp.asarray(thg[:, :2]), jnp.asarray(n0)))
     ranked = []
     for h in range(len(idx)):
         R, L = thg[h, 3], thg[h, 4]
         if not (5e-4 < R < 0.05 and 5e-3 < L < 1.0 and np.all(np.isfinite(g[h]))):
             continue
-        n = np.asarray(normal_from_angles(jnp.asarray(thg[h, :2]), jnp.asarray(n0[h])))
+        n = normals_g[h]
         # the bottom rim can only rest on a face the peg points into (tilt < 60 deg)
         into = -(a @ n) > 0.5
         inl = (np.abs(g[h]) < 3 * sigma0) & valid & into

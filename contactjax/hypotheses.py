@@ -1,0 +1,96 @@
+"""Whole-trial plane hypotheses grown from single-window face fits (pass 1).
+
+A window whose face-model fit (free plane, peg radius R and length L) is good
+may be a true face contact or free motion that happens to lie in a plane. Each
+such window fit is grown over the whole trial by region growing: take every
+sample within ``k_in`` noise scales of the hypothesis' plane as an inlier, refit
+the plane, R and L to the inliers, repeat. A true face fit spreads over the
+whole face segment; a lucky fit to free motion stays confined to its window.
+
+The refit of one round works on at most ``n_fit`` inliers, spread evenly over the
+inliers' time order: a round only has to move the hypothesis towards the plane
+of its current inliers, and a few hundred well-spread samples fix the plane, R
+and L as well as all of them do, at a cost that no longer grows with the trial's
+length. Inliers are still classified on every sample, and the returned face
+gaps are those of every sample.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from .estimate import face_residuals
+from .geometry import normal_from_angles
+from .lm import levenberg_marquardt
+from .lockstep import batchable
+
+#: most inliers a growth round refits to (``None``: all of them)
+N_FIT = 256
+
+
+def spread_subset(mask: Bool[Array, " N"], k: int):
+    """Indices of at most ``k`` true entries of ``mask``, evenly spread over their order.
+
+    With ``m = sum(mask)`` true entries, entry ``j`` is the ``floor(j max(m, k) / k)``-th
+    true one (so every one of them when ``m <= k``).
+    **Returns:** ``(indices (k,) int, used (k,) bool)``; unused slots point at index 0.
+    """
+    csum = jnp.cumsum(mask.astype(jnp.int32))
+    m = csum[-1]
+    j = jnp.arange(k)
+    rank = (j * jnp.maximum(m, k)) // k
+    used = rank < m
+    idx = jnp.searchsorted(csum, rank + 1, side="left")
+    return jnp.where(used, idx, 0), used
+
+
+def _grow_one(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, k_in: float, n_fit):
+    """Region growing from one window's face fit: inliers -> LM on (a subset of) them -> ..."""
+    ones = jnp.ones(p.shape[0], bool)
+
+    def body(_, th):
+        g = face_residuals(th, (n0, p, rot, ones))
+        n = normal_from_angles(th[:2], n0)
+        into = -(rot[:, :, 2] @ n) > 0.5  # the rim rests on a face the peg points into
+        inl = (jnp.abs(g) < k_in * sigma) & valid & into
+        if n_fit is None or n_fit >= p.shape[0]:
+            args = (n0, p, rot, inl)
+        else:
+            idx, used = spread_subset(inl, n_fit)
+            args = (n0, p[idx], rot[idx], used)
+        res = levenberg_marquardt(face_residuals, th, args, max_iter=max_iter)
+        return jnp.where(jnp.all(jnp.isfinite(res.x)), res.x, th)
+
+    theta = jax.lax.fori_loop(0, rounds, body, theta)
+    g = face_residuals(theta, (n0, p, rot, ones))
+    return theta, g
+
+
+@batchable(static_argnames=("rounds", "max_iter", "n_fit"))
+def grow_face_hypotheses(
+    theta: Float[Array, "H 5"],
+    n0: Float[Array, "H 3"],
+    p: Float[Array, "N 3"],
+    rot: Float[Array, "N 3 3"],
+    valid: Bool[Array, " N"],
+    sigma: float,
+    rounds: int = 6,
+    max_iter: int = 30,
+    k_in: float = 3.0,
+    n_fit: int | None = N_FIT,
+):
+    """Grow each face hypothesis (a window fit) over the whole trial.
+
+    ``theta = [beta1, beta2, d, R, L]`` about the reference normals ``n0`` (as
+    :func:`contactjax.estimate.face_residuals`). Each of ``rounds`` rounds takes
+    every valid sample within ``k_in * sigma`` (m) of the plane, on a face the peg
+    points into, as an inlier and refits the plane, R and L by LM (``max_iter``)
+    to at most ``n_fit`` of them (``None``: all).
+
+    **Returns:** ``(theta (H, 5), face gaps (H, N) m)`` of the grown hypotheses.
+    """
+    return jax.vmap(
+        lambda th, n: _grow_one(th, n, p, rot, valid, sigma, rounds, max_iter, k_in, n_fit)
+    )(theta, n0)

@@ -1,0 +1,98 @@
+"""Plane-hypothesis growth (contactjax.hypotheses) against the original full-sample
+growth and against simulator ground truth."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from contactjax import estimate
+import jax
+
+from contactjax.geometry import normal_from_angles
+from contactjax.hypotheses import grow_face_hypotheses, spread_subset
+from contactjax.simulate import SimConfig, simulate_trial
+
+
+_normals = jax.vmap(normal_from_angles)
+
+
+def _spread_reference(mask, k):
+    """numpy: the floor(j max(m, k) / k)-th true entry for j < k (those that exist)."""
+    where = np.flatnonzero(mask)
+    m = where.size
+    ranks = (np.arange(k) * max(m, k)) // k
+    used = ranks < m
+    idx = np.where(used, where[np.minimum(ranks, max(m - 1, 0))] if m else 0, 0)
+    return idx, used
+
+
+@pytest.mark.parametrize("n_true", [0, 1, 7, 16, 17, 50, 200])
+def test_spread_subset_matches_numpy(n_true):
+    rng = np.random.default_rng(n_true)
+    mask = np.zeros(200, bool)
+    mask[rng.choice(200, n_true, replace=False)] = True
+    idx, used = (np.asarray(v) for v in spread_subset(jnp.asarray(mask), 16))
+    ref_idx, ref_used = _spread_reference(mask, 16)
+    np.testing.assert_array_equal(used, ref_used)
+    np.testing.assert_array_equal(idx[used], ref_idx[used])
+    assert used.sum() == min(n_true, 16)
+    assert np.all(mask[idx[used]]) and len(set(idx[used].tolist())) == used.sum()
+
+
+@pytest.fixture(scope="module")
+def face_trial():
+    # long contact segments: ~200 face samples at 25 Hz, enough to pin the plane, R and L
+    cfg = SimConfig.preset(
+        "medium", rate=25.0, sequence="likely", contact_point="fixed", contact_duration=(8.0, 9.0)
+    )
+    tr = simulate_trial(np.random.default_rng(3), cfg, name="grow")
+    poses = estimate.prepare_poses(tr)
+    return tr, poses
+
+
+def _starts(tr):
+    """Two hypotheses about the true normal: the true plane and peg, and one with R 5 % off."""
+    truth = tr.truth
+    n = np.asarray(truth["hole_axis"], float)
+    d = float(n @ np.asarray(truth["hole_center"], float))
+    R, L = truth["peg_radius"], truth["peg_length"]
+    theta = np.array([[0.0, 0.0, d, R, L], [0.0, 0.0, d, 1.05 * R, L]])
+    return jnp.asarray(theta), jnp.asarray(np.stack([n, n])), (n, d, R, L)
+
+
+def test_grow_all_samples_equals_original(face_trial):
+    tr, poses = face_trial
+    theta, n0, _ = _starts(tr)
+    args = (theta, n0, jnp.asarray(poses.p), jnp.asarray(poses.rot), jnp.ones(poses.t.shape[0], bool), 5e-5)
+    ref_th, ref_g = estimate.grow_face_hypotheses(*args)
+    th, g = grow_face_hypotheses(*args, n_fit=None)
+    np.testing.assert_allclose(np.asarray(th), np.asarray(ref_th), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(ref_g), rtol=0, atol=1e-12)
+
+
+def test_grow_on_subset_recovers_true_face(face_trial):
+    tr, poses = face_trial
+    theta, n0, (n, d, R, L) = _starts(tr)
+    N = poses.t.shape[0]
+    sigma = 5e-5  # the medium preset's position noise
+    args = (theta, n0, jnp.asarray(poses.p), jnp.asarray(poses.rot), jnp.ones(N, bool), sigma)
+    n_fit = 64
+    th, g = (np.asarray(v) for v in grow_face_hypotheses(*args, n_fit=n_fit))
+    _, g_all = (np.asarray(v) for v in grow_face_hypotheses(*args, n_fit=None))
+    face = np.asarray(tr.state) == 2
+    assert face.sum() > 2 * n_fit  # the subset really is a subset
+    normals = np.asarray(_normals(jnp.asarray(th[:, :2]), n0))
+    for h in range(2):
+        # this face's tilt range pins the normal and R only loosely (a fit to all true
+        # face samples from the truth lands ~0.5 deg and ~10 % off): bounds to match
+        assert np.degrees(np.arccos(min(1.0, normals[h] @ n))) < 1.0
+        assert abs(th[h, 3] - R) < 0.25 * R and abs(th[h, 4] - L) < 0.03 * L
+        inl = np.abs(g[h]) < 3 * sigma
+        # the grown plane takes in nearly every true face sample, and little else
+        assert np.mean(inl[face]) > 0.95
+        assert np.sum(inl & ~face) < 0.05 * face.sum()
+        # and fits them as well as the growth on every inlier does
+        rms, rms_all = (np.sqrt(np.mean(v[h][face] ** 2)) for v in (g, g_all))
+        assert rms < 1.1 * rms_all
