@@ -557,26 +557,20 @@ def _prepare_batch(log_emis, mask, lengths, fn: str):
     return log_emis, mask, lengths, in_axes
 
 
-#: Trials per block of the batched Viterbi: a block's back-pointers (T x block x K
-#: int8) stay in cache and are reused block after block instead of one fresh
-#: (T, B, K) buffer (its page faults cost more than the recursion at K = 4).
-VITERBI_BLOCK = 128
+#: Trials per block of the batched Viterbi: a block's stored deltas (T x block x K)
+#: stay in cache and are reused block after block (a fresh (T, B, K) buffer's page
+#: faults cost more than the recursion at K = 4); 40 was fastest on 2 CPU cores.
+VITERBI_BLOCK = 40
 
 
-def _max_step(delta, log_trans, bp_dtype):
-    """One max-product step over a (b, K) block: ``(max_i delta[:, i] + A[i, :], argmax_i)``.
-
-    A compare/select chain over the (static) predecessor index: ties go to the
-    lower index, as ``argmax``; elementwise code that XLA fuses into one loop.
-    """
-    K = log_trans.shape[0]
-    best = delta[:, 0:1] + log_trans[0][None, :]
-    arg = jnp.zeros(best.shape, bp_dtype)
-    for i in range(1, K):
-        s = delta[:, i : i + 1] + log_trans[i][None, :]
-        better = s > best
-        best = jnp.where(better, s, best)
-        arg = jnp.where(better, jnp.asarray(i, bp_dtype), arg)
+def _argmax_chain(scores):
+    """``(max, argmax)`` over the last axis (static size) by compare/select, ties to the lower index."""
+    best = scores[..., 0]
+    arg = jnp.zeros(best.shape, jnp.int32)
+    for i in range(1, scores.shape[-1]):
+        better = scores[..., i] > best
+        best = jnp.where(better, scores[..., i], best)
+        arg = jnp.where(better, i, arg)
     return best, arg
 
 
@@ -619,9 +613,11 @@ def batched_viterbi(
     """`viterbi` for a batch of trials sharing `log_init`/`log_trans`.
 
     Same answer as `jax.vmap(viterbi)` (same additions in the same order, ties
-    to the lower index), computed faster: time-major over blocks of
-    `VITERBI_BLOCK` trials, the max over predecessors as a compare/select chain,
-    int8 back-pointers (K <= 127).
+    to the lower index), computed faster for K <= 64: time-major over blocks of
+    `VITERBI_BLOCK` trials, a forward pass of maxima only that keeps each step's
+    deltas, and a backtrace that recomputes only the back-pointer of the state
+    taken (storing back-pointers for every state cost three times the recursion
+    in XLA's CPU code).
 
     **Arguments:**
 
@@ -641,32 +637,37 @@ def batched_viterbi(
         log_init, log_trans, log_emis, mask, lengths, "batched_viterbi"
     )
     B, T, K = emis.shape
-    if K > 127:
+    if K > 64:
         return jax.vmap(viterbi, in_axes=(None, None, 0, None, 0))(
             log_init, log_trans, emis, None, jnp.sum(valid, axis=1)
         )
-    bp_dtype = jnp.int8
+    trans_to = log_trans.T  # [to, from]
 
     def block(args):
         e, v = args  # (b, T, K), (b, T)
         e = jnp.swapaxes(e, 0, 1)  # time-major: each step reads one (b, K) slab
         v = jnp.swapaxes(v, 0, 1)
-        identity = jnp.broadcast_to(jnp.arange(K, dtype=bp_dtype), e.shape[1:])
 
+        # forward: max only, keeping each step's predecessor deltas
         def fwd(delta, inp):
             e_t, v_t = inp
-            best, arg = _max_step(delta, log_trans, bp_dtype)
-            vt = v_t[:, None]
-            return jnp.where(vt, best + e_t, delta), jnp.where(vt, arg, identity)
+            best = delta[:, 0:1] + log_trans[0][None, :]
+            for i in range(1, K):
+                best = jnp.maximum(best, delta[:, i : i + 1] + log_trans[i][None, :])
+            return jnp.where(v_t[:, None], best + e_t, delta), delta
 
-        delta_last, bps = jax.lax.scan(fwd, log_init[None, :] + e[0], (e[1:], v[1:]))
+        delta_last, prev_delta = jax.lax.scan(fwd, log_init[None, :] + e[0], (e[1:], v[1:]))
         last = jnp.argmax(delta_last, axis=1).astype(jnp.int32)
 
-        def back(s, bp):
-            prev = jnp.take_along_axis(bp, s[:, None], axis=1)[:, 0].astype(jnp.int32)
+        # backtrace: the back-pointer of the state taken, recomputed from the stored
+        # deltas with the forward's own additions (so the same maximum and tie order)
+        def back(s, inp):
+            d_prev, v_t = inp
+            _, arg = _argmax_chain(d_prev + trans_to[s])
+            prev = jnp.where(v_t, arg, s)  # a padded step stays put
             return prev, prev
 
-        _, prev = jax.lax.scan(back, last, bps, reverse=True)
+        _, prev = jax.lax.scan(back, last, (prev_delta, v[1:]), reverse=True)
         path = jnp.concatenate([prev, last[None]], axis=0)
         return jnp.swapaxes(path, 0, 1), jnp.max(delta_last, axis=1)
 

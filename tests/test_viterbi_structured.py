@@ -136,11 +136,11 @@ def test_structured_matches_hmmlearn_on_the_pipeline_chain():
         assert float(lp[b]) == pytest.approx(ref_lp, rel=1e-12)
 
 
-@pytest.mark.parametrize("B", [1, 127, 128, 129, 300])
-def test_batched_viterbi_equals_one_by_one_across_block_boundaries(B):
-    """`batched_viterbi` runs blocks of VITERBI_BLOCK trials (padding the last): rows as `viterbi`."""
+@pytest.mark.parametrize("B,K", [(1, 4), (39, 4), (40, 4), (41, 4), (300, 4), (45, 20)])
+def test_batched_viterbi_equals_one_by_one_across_block_boundaries(B, K):
+    """`batched_viterbi` runs blocks of VITERBI_BLOCK (40) trials, padding the last: rows as `viterbi`."""
     rng = np.random.default_rng(B)
-    K, T = 4, 23
+    T = 23
     li = np.log(rng.dirichlet(np.ones(K)))
     lt = np.log(rng.dirichlet(np.ones(K), K))
     lt[1, 3] = -np.inf
