@@ -16,11 +16,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from . import contacts
+from . import contacts, facefit
 from .lockstep import batchable
 from .geometry import normal_from_angles, safe_sqrt, tangent_basis
 from .io import Trial
-from .lm import NONFINITE, LMResult, condition_number, levenberg_marquardt
+from .lm import CONVERGED, MAX_ITERATIONS, NONFINITE, LMResult, condition_number, levenberg_marquardt
 
 
 @dataclass(frozen=True)
@@ -260,8 +260,9 @@ def cap_normals(n_c: Float[Array, "3"], n_points: int = 96, max_deg: float = 25.
     )
 
 
-#: Initial search of the face fit: candidate normals within FACE_CAP_DEG of -mean(a).
-FACE_CAP_POINTS, FACE_CAP_DEG = 96, 25.0
+#: Initial search of the face fit: candidate normals within FACE_CAP_DEG of -mean(a)
+#: (the same cap as :mod:`contactjax.facefit` scans).
+FACE_CAP_POINTS, FACE_CAP_DEG = facefit.GRID_POINTS, facefit.GRID_DEG
 
 
 def face_initial_normals(p, rot, mask, k: int = 1):
@@ -314,14 +315,18 @@ def fit_face_window_lm5(p, rot, mask, max_iter: int = 30):
     return res, n0, _rms(res.cost, m, 5)
 
 
-#: ``method`` of :func:`fit_face_windows`: "varpro" (converged) or "lm5" (original, faster)
-FACE_METHODS = ("varpro", "lm5")
+#: ``method`` of :func:`fit_face_windows`: "varpro" (converged, batched closed-form Newton,
+#: :mod:`contactjax.facefit`), "lm5" (original 5-parameter LM) or "varpro-lm" (the previous
+#: per-window variable projection through :func:`levenberg_marquardt`, kept as a reference)
+FACE_METHODS = ("varpro", "lm5", "varpro-lm")
 
 
 def fit_face_window(p, rot, mask, max_iter: int = 30, method: str = "lm5"):
     """Fit model 2 (free plane, R, L) to one window.
 
-    ``method="lm5"`` (default) runs :func:`fit_face_window_lm5`; ``method="varpro"`` what follows.
+    ``method="lm5"`` (default) runs :func:`fit_face_window_lm5`; ``method="varpro"`` the batched
+    solver of :mod:`contactjax.facefit` on a batch of one (``x = [0, 0, d, R, L]`` about the
+    fitted normal); ``method="varpro-lm"`` what follows (the previous variable projection).
 
     Variable projection: Levenberg–Marquardt over the two normal angles only,
     with (d, R, L) solved exactly at every step (:func:`face_projection`), and the
@@ -338,6 +343,9 @@ def fit_face_window(p, rot, mask, max_iter: int = 30, method: str = "lm5"):
         raise ValueError(f"method must be one of {FACE_METHODS}, got {method!r}")
     if method == "lm5":
         return fit_face_window_lm5(p, rot, mask, max_iter)
+    if method == "varpro":
+        # the batched solver works on windows in lanes; one window is a batch of one
+        return jax.tree_util.tree_map(lambda x: x[0], _fit_face_varpro_batch(p[None], rot[None], mask[None]))
     starts = face_initial_normals(p, rot, mask, FACE_STARTS)
 
     def solve(n0):
@@ -370,6 +378,24 @@ def fit_face_window(p, rot, mask, max_iter: int = 30, method: str = "lm5"):
     return res, n0, _rms(res.cost, m, 5)
 
 
+def _fit_face_varpro_batch(p, rot, mask):
+    """:func:`contactjax.facefit.fit_face_batch` packed as ``(LMResult, n0, rms)`` with a batch
+    axis; the reference normal is the fitted one, so ``x = [0, 0, d, R, L]``."""
+    out = facefit.fit_face_batch(p, rot, mask)
+    zero = jnp.zeros_like(out["d"])
+    theta = jnp.stack([zero, zero, out["d"], out["R"], out["L"]], axis=-1)
+    status = jnp.where(
+        out["finite"], jnp.where(out["converged"], CONVERGED, MAX_ITERATIONS), NONFINITE
+    )
+    m = jnp.sum(mask, axis=-1)
+    res = LMResult(
+        x=theta, cost=out["cost"], residuals=jnp.zeros(mask.shape, p.dtype),
+        jac=jnp.zeros(mask.shape + (5,), p.dtype), iterations=out["accepted"], status=status,
+        cond=out["cond"],
+    )
+    return res, out["n"], _rms(out["cost"], m, 5)
+
+
 @batchable(static_argnames=("max_iter", "method"))
 def fit_face_windows(win: Windows, max_iter: int = 30, method: str = "lm5"):
     """Model 2 with free plane/R/L on every window (pass 1).
@@ -383,6 +409,10 @@ def fit_face_windows(win: Windows, max_iter: int = 30, method: str = "lm5"):
     **Returns:** ``(WindowFit, normals (W, 3))`` with ``theta = [beta1, beta2, d, R, L]``
     relative to each window's reference normal, and the fitted unit normals.
     """
+    if method == "varpro":
+        res, normals, rms = _fit_face_varpro_batch(win.p, win.rot, win.mask)
+        fit = WindowFit(theta=res.x, rms=rms, cond=res.cond, status=res.status, iterations=res.iterations)
+        return fit, normals
     res, n0, rms = jax.vmap(lambda p, r, m: fit_face_window(p, r, m, max_iter, method))(
         win.p, win.rot, win.mask
     )
