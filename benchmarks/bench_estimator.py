@@ -466,7 +466,13 @@ def main(argv=None):
         help="simulated sample rate (Hz), the same for every trial",
     )
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--no-optimistix", action="store_true", help="skip the optimistix row")
+    ap.add_argument("--no-optimistix", action="store_true", help="skip the optimistix rows")
+    ap.add_argument(
+        "--optimistix",
+        default="1e-10,1e-14,128;1e-8,1e-8,256;1e-13,1e-18,1024",
+        help="optimistix LevenbergMarquardt settings 'rtol,atol,max_steps;...', one row each; the first is "
+        "the reference of the 'vs optimistix' column",
+    )
     ap.add_argument("--out", "--json", dest="json", type=str, default=None, help="write all figures to this JSON file")
     ap.add_argument(
         "--scaling",
@@ -659,49 +665,58 @@ def main(argv=None):
         extra["quality"] = qual_pair(extra["cost"], ref["face"], lab_q, "face")
 
     # ---- optimistix (optional)
-    ox = None
+    # one row per setting; the first is the reference of the "vs optimistix" column
+    oxs = []
     if not args.no_optimistix:
         try:
             import optimistix as optx
 
-            ox_rtol, ox_atol, ox_steps = 1e-10, 1e-14, 128
-            solver = optx.LevenbergMarquardt(rtol=ox_rtol, atol=ox_atol)
+            for spec in args.optimistix.split(";"):
+                if not spec.strip():
+                    continue
+                ox_rtol, ox_atol, ox_steps = (float(v) for v in spec.split(","))
+                ox_steps = int(ox_steps)
+                solver = optx.LevenbergMarquardt(rtol=ox_rtol, atol=ox_atol)
 
-            def ox_one(p, rot, mask):
-                nn, x0 = _face_init_one(p, rot, mask)
-                sol = optx.least_squares(
-                    E.face_residuals,
-                    solver,
-                    x0,
-                    args=(nn, p, rot, mask),
-                    max_steps=ox_steps,
-                    throw=False,
+                def ox_one(p, rot, mask, solver=solver, ox_steps=ox_steps):
+                    nn, x0 = _face_init_one(p, rot, mask)
+                    sol = optx.least_squares(
+                        E.face_residuals,
+                        solver,
+                        x0,
+                        args=(nn, p, rot, mask),
+                        max_steps=ox_steps,
+                        throw=False,
+                    )
+                    return nn, sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+
+                ox_vm = jax.jit(jax.vmap(ox_one))
+                o_first, o_med, o_ts, (o_n, o_x, o_ok, o_steps) = timed(
+                    lambda ox_vm=ox_vm: ox_vm(win.p, win.rot, win.mask), args.repeats
                 )
-                return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
-
-            ox_vm = jax.jit(jax.vmap(ox_one))
-            o_first, o_med, o_ts, (o_x, o_ok, o_steps) = timed(
-                lambda: ox_vm(win.p, win.rot, win.mask), args.repeats
-            )
-            o_x = np.asarray(o_x)
-            o_cost = np.array([cost_np("face", i, D, o_x[i]) for i in qidx])
-            ox = dict(
-                version=optx.__version__,
-                rtol=ox_rtol,
-                atol=ox_atol,
-                max_steps=ox_steps,
-                first_s=o_first,
-                steady_s=o_med,
-                steady_all_s=o_ts,
-                fits=N,
-                fits_per_s=N / o_med,
-                successful=float(np.mean(np.asarray(o_ok))),
-                steps_median=float(np.median(np.asarray(o_steps))),
-                steps_max=int(np.max(np.asarray(o_steps))),
-                quality=qual_pair(o_cost, ref["face"], lab_q, "face"),
-            )
+                o_x, o_n = np.asarray(o_x), np.asarray(o_n)
+                # optimistix's x0 normal is its own (the same grid code), cost evaluated about it
+                o_cost = np.array(
+                    [cost_np("face", i, dict(D, n0=o_n), o_x[i]) for i in qidx]
+                )
+                oxs.append(dict(
+                    version=optx.__version__,
+                    rtol=ox_rtol,
+                    atol=ox_atol,
+                    max_steps=ox_steps,
+                    first_s=o_first,
+                    steady_s=o_med,
+                    steady_all_s=o_ts,
+                    fits=N,
+                    fits_per_s=N / o_med,
+                    successful=float(np.mean(np.asarray(o_ok))),
+                    steps_median=float(np.median(np.asarray(o_steps))),
+                    steps_max=int(np.max(np.asarray(o_steps))),
+                    quality=qual_pair(o_cost, ref["face"], lab_q, "face"),
+                ))
         except ImportError as e:  # pragma: no cover
             print(f"  optimistix skipped: {e}")
+    ox = oxs[0] if oxs else None
 
     # ---- figures
     sc_fps = {k: ns / t for k, t in sc_time.items()}
@@ -760,16 +775,16 @@ def main(argv=None):
             qmean([q_ours[m] for m in MODELS]),
         ),
     ]
-    if ox:
+    for o in oxs:
         rows.append(
             (
-                "optimistix LM jit(vmap) (m2)",
+                f"optimistix LM jit(vmap) (m2) rtol={o['rtol']:g} atol={o['atol']:g} max_steps={o['max_steps']}",
                 N,
-                ox["first_s"],
-                ox["steady_s"],
-                ox["fits_per_s"],
-                ox["fits_per_s"] / sc_fps["face"],
-                qstr(ox["quality"]),
+                o["first_s"],
+                o["steady_s"],
+                o["fits_per_s"],
+                o["fits_per_s"] / sc_fps["face"],
+                qstr(o["quality"]),
             )
         )
     rows += [
@@ -843,12 +858,16 @@ def main(argv=None):
         f"the issue's figure); ours total is {ours_all_fps / MACHINE_LIMIT_FPS:.2%} of it on a machine with "
         f"1-min load {os.getloadavg()[0]:.1f} on {mi['cpus_usable']} cores."
     )
-    if ox:
+    for o in oxs:
         print(
-            f"ours face vs optimistix (same windows, x0 and model): {ours_face_fps / ox['fits_per_s']:.1f}x "
-            f"(target >= 20x); ours face vs scipy loop: {ours_face_fps / sc_fps['face']:.1f}x, ours total vs "
-            f"scipy total: {ours_all_fps / sc_all_fps:.1f}x (target >= 100x)"
+            f"ours face vs optimistix rtol={o['rtol']:g} atol={o['atol']:g} max_steps={o['max_steps']} (same windows, "
+            f"init and model; its quality own {o['quality']['own']['match']:.3f}): {ours_face_fps / o['fits_per_s']:.1f}x "
+            f"(target >= 20x at the same accuracy)"
         )
+    print(
+        f"ours face vs scipy loop: {ours_face_fps / sc_fps['face']:.1f}x, ours total vs "
+        f"scipy total: {ours_all_fps / sc_all_fps:.1f}x (target >= 100x)"
+    )
     print(
         f"fits = (window, model) pairs. compile s = wall time of the first call (trace + compile + one run); "
         f"steady s = best of {args.repeats} calls; scipy: median of {args.scipy_repeats} loops over {ns} "
@@ -881,11 +900,12 @@ def main(argv=None):
             f"{extra['quality']['own']['median_rel_excess']:.1e}); iterations median {np.median(extra['iterations']):.0f}; status "
             f"{np.bincount(extra['status'], minlength=4).tolist()}"
         )
-    if ox:
+    for ox in oxs:
         qo = ox["quality"]["all"]
         print(
             f"  optimistix {ox['version']}: rtol={ox['rtol']:g} atol={ox['atol']:g} max_steps={ox['max_steps']}, "
-            f"init inside the jitted call; all {qo['match']:.3f} (worse {qo['worse']:.3f}, better {qo['better']:.3f}); "
+            f"init inside the jitted call; all {qo['match']:.3f} (worse {qo['worse']:.3f}, better {qo['better']:.3f}), "
+            f"own {ox['quality']['own']['match']:.3f} of {ox['quality']['own']['n']}; "
             f"RESULTS.successful {ox['successful']:.3f}; steps median {ox['steps_median']:.0f} max {ox['steps_max']}"
         )
     print(
@@ -1002,7 +1022,7 @@ def main(argv=None):
                 quality=q_scipy,
                 reference=dict(windows=int(len(qidx)), wall_s=t_ref, tol=1e-15, max_nfev=5000),
             ),
-            optimistix=ox,
+            optimistix=oxs,
             scipy_tight_vs_best=q_scipy_tight,
             scipy_tight_vs_continued=q_scipy_cont,
             machine_limit_fits_per_s=MACHINE_LIMIT_FPS,
