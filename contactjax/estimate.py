@@ -401,13 +401,16 @@ def fit_face_windows(win: Windows, max_iter: int = 30, method: str = "lm5"):
     """Model 2 with free plane/R/L on every window (pass 1).
 
     ``method``: ``"lm5"`` (default; LM on the five parameters, fast, often short
-    of the minimum at ``max_iter=30``) or ``"varpro"`` (variable projection with
-    an exact-Hessian LM from three starts: reaches scipy's tight minimum or a
-    lower one on >99% of face-contact windows, at several times the cost); see
-    :func:`fit_face_window` and ``benchmarks/bench_estimator.py``.
+    of the minimum at ``max_iter=30``), ``"varpro"`` (:func:`contactjax.facefit.fit_face_batch`:
+    variable projection, a 128-normal scan and closed-form exact-Newton steps from its 8
+    best local minima; reaches the best known minimum on 99.5 % of true face-contact
+    windows in ``benchmarks/bench_estimator.py``; ``max_iter`` does not apply, its
+    ``iterations`` are the accepted Newton steps) or ``"varpro-lm"`` (the previous
+    per-window variable projection through :func:`~contactjax.lm.levenberg_marquardt`).
 
     **Returns:** ``(WindowFit, normals (W, 3))`` with ``theta = [beta1, beta2, d, R, L]``
-    relative to each window's reference normal, and the fitted unit normals.
+    relative to each window's reference normal (for ``"varpro"`` the fitted normal
+    itself, so ``beta = 0``), and the fitted unit normals.
     """
     if method == "varpro":
         res, normals, rms = _fit_face_varpro_batch(win.p, win.rot, win.mask)

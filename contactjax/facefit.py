@@ -36,6 +36,9 @@ GRID_POINTS, GRID_DEG = 128, 30.0
 #: start: on 995 true face-contact windows of bench_estimator, 3 starts reached the best known
 #: minimum on 97.6 %, 6 on 99.2 %, 8 on 99.5 %; 16 iterations left 4 of them unconverged, 20 none.
 STARTS, ITERS = 8, 20
+#: After PRUNE[0] iterations only the PRUNE[1] lowest starts of each window go on (1.6x faster;
+#: the same 990 of 995 windows reach the best known minimum).
+PRUNE = (10, 3)
 #: Initial trust radius (rad) of the Newton steps: about the grid spacing.
 RADIUS0 = 0.05
 
@@ -164,18 +167,19 @@ def _select(ok, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(ok, x, y), a, b)
 
 
-def _newton(D: _Data, n0, iters: int, radius0: float):
+def _newton(D: _Data, n0, iters: int, radius0: float, carry=None):
     """Trust-region exact-Newton iterations on the projected cost from normals n0 (3, B).
 
     The 2x2 Hessian is diagonalised in closed form; negative curvature is shifted to
     a small positive value, and the step is clipped to the trust radius (rad), which
     doubles after a good step and shrinks 4x after a poor one.
     """
-    st = _linear(D, n0)
-    md = _newton_model(D, st)
     keep = ("n", "f", "L", "R", "d")
-    one = jnp.ones_like(st["f"])
-    carry = dict({k: st[k] for k in keep}, **md, rad=radius0 * one, acc=jnp.zeros(st["f"].shape, jnp.int32))
+    if carry is None:
+        st = _linear(D, n0)
+        md = _newton_model(D, st)
+        one = jnp.ones_like(st["f"])
+        carry = dict({k: st[k] for k in keep}, **md, rad=radius0 * one, acc=jnp.zeros(st["f"].shape, jnp.int32))
 
     def body(_, c):
         h11, h12, h22, g1, g2 = c["h11"], c["h12"], c["h22"], c["g1"], c["g2"]
@@ -317,6 +321,7 @@ def fit_face_batch(
     radius0: float = RADIUS0,
     local_minima: bool = True,
     chunk: int = 128,
+    prune: tuple[int, int] | None = PRUNE,
 ):
     """Fit model 2 (free plane, R, L) to every window; see the module docstring.
 
@@ -330,7 +335,7 @@ def fit_face_batch(
     """
     W = mask.shape[0]
     kw = dict(grid_points=grid_points, grid_deg=grid_deg, starts=starts, iters=iters, radius0=radius0,
-              local_minima=local_minima)
+              local_minima=local_minima, prune=prune)
     if W <= chunk:
         return _fit_face_lanes(p, rot, mask, **kw)
     k = -(-W // chunk)
@@ -355,6 +360,7 @@ def _fit_face_lanes(
     iters: int = ITERS,
     radius0: float = RADIUS0,
     local_minima: bool = True,
+    prune: tuple[int, int] | None = None,
 ):
     """:func:`fit_face_batch` on one chunk of windows, all lanes at once."""
     W, M = mask.shape
@@ -384,13 +390,37 @@ def _fit_face_lanes(
         f = jnp.where(jnp.arange(grid_points)[:, None] == k[None, :], jnp.inf, f)
     kk = jnp.stack(picks)  # (S, W)
     n0 = ct[kk][None] * nc[:, None] + c1[kk][None] * e1[:, None] + c2[kk][None] * e2[:, None]  # (3, S, W)
+    def lanes(S):
+        return _Data(
+            jnp.broadcast_to(P[:, :, None], (3, M, S, W)).reshape(3, M, S * W),
+            jnp.broadcast_to(A[:, :, None], (3, M, S, W)).reshape(3, M, S * W),
+            jnp.broadcast_to(w[:, None], (M, S, W)).reshape(M, S * W),
+        )
+
     S = starts
-    Db = _Data(
-        jnp.broadcast_to(P[:, :, None], (3, M, S, W)).reshape(3, M, S * W),
-        jnp.broadcast_to(A[:, :, None], (3, M, S, W)).reshape(3, M, S * W),
-        jnp.broadcast_to(w[:, None], (M, S, W)).reshape(M, S * W),
-    )
-    out = _newton(Db, n0.reshape(3, S * W), iters, radius0)
+    if prune is None:
+        out = _newton(lanes(S), n0.reshape(3, S * W), iters, radius0)
+    else:
+        # all starts for a few iterations, then only the best ``keep`` of each window
+        it_a, keep = prune
+        out = _newton(lanes(S), n0.reshape(3, S * W), it_a, radius0)
+        fS = out["f"].reshape(S, W)
+        fS = jnp.where(jnp.isfinite(fS), fS, jnp.inf)
+        sel = []
+        for _ in range(keep):
+            k = jnp.argmin(fS, axis=0)
+            sel.append(k)
+            fS = jnp.where(jnp.arange(S)[:, None] == k[None, :], jnp.inf, fS)
+        sel = jnp.stack(sel)  # (keep, W)
+
+        def gather(x, sel=sel):
+            x = x.reshape(x.shape[:-1] + (S, W))
+            idx = jnp.broadcast_to(sel, x.shape[:-2] + sel.shape)
+            return jnp.take_along_axis(x, idx, axis=-2).reshape(x.shape[:-2] + (keep * W,))
+
+        carry = jax.tree_util.tree_map(gather, out)
+        S = keep
+        out = _newton(lanes(S), None, iters - it_a, radius0, carry=carry)
     fS = out["f"].reshape(S, W)
     best = jnp.argmin(jnp.where(jnp.isfinite(fS), fS, jnp.inf), axis=0)
 
