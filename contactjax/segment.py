@@ -137,17 +137,22 @@ def _decode(obs, obs_mask, table, log_init, log_trans, length=None, state_of=Non
     :func:`task.expand_min_duration`); the path is returned in states.
     """
     em = task.GaussianEmissions.from_table(table)
-    le = hmm.gaussian_log_emissions(jnp.asarray(obs), jnp.asarray(obs_mask), em.means, em.log_scales)
-    if state_of is not None:
-        le = le[:, jnp.asarray(state_of)]
-    # a sample no state can explain (or a NaN score) is a missing observation, not a dead end
-    mask = hmm.observable_mask(le, jnp.asarray(obs_mask.any(axis=1)))
+    cols = np.arange(em.means.shape[0]) if state_of is None else np.asarray(state_of)
+    le, mask = _log_emissions(jnp.asarray(obs), jnp.asarray(obs_mask), em.means, em.log_scales, jnp.asarray(cols))
     path, _ = _viterbi(jnp.asarray(log_init), jnp.asarray(log_trans), le, mask, length)
     path = np.asarray(path)
     return path if state_of is None else np.asarray(state_of)[path]
 
 
 _viterbi = batchable(hmm.viterbi)
+
+
+@batchable
+def _log_emissions(obs, obs_mask, means, log_scales, cols):
+    """Log emissions (T, len(cols)) of the states ``cols`` and the observable mask (T,)."""
+    le = hmm.gaussian_log_emissions(obs, obs_mask, means, log_scales)[:, cols]
+    # a sample no state can explain (or a NaN score) is a missing observation, not a dead end
+    return le, hmm.observable_mask(le, obs_mask.any(axis=1))
 
 
 def _hmm_matrices(preset: str, dt: float, cfg: AnalysisConfig):
@@ -229,14 +234,20 @@ def pool_face(poses: Poses, sel: np.ndarray, n_init, R_init, L_init):
         theta0 = ths[np.flatnonzero(ok)[np.argmin(costs[ok])]]
     res, inl = _pooled_lm(lambda th, m: _face_pool_step(th, n0, p, rot, m), theta0, sel)
     th = np.asarray(res.x)
-    n = np.asarray(normal_from_angles(res.x[:2], n0))
-    r = np.asarray(face_residuals(res.x, (n0, p, rot, jnp.asarray(inl))))[inl]
+    n, r = (np.asarray(v) for v in _face_normal_residuals(res.x, n0, p, rot, jnp.asarray(inl)))
+    r = r[inl]
     s = float(np.sqrt(np.sum(r**2) / max(inl.sum() - 5, 1)))
     return (
         PegPlane(n=jnp.asarray(n), d=jnp.asarray(th[2]), R=jnp.asarray(th[3]), L=jnp.asarray(th[4])),
         s,
         inl,
     )
+
+
+@batchable
+def _face_normal_residuals(theta, n0, p, rot, mask):
+    """Unit normal (3,) and masked face residuals (N,) of a face fit ``theta`` about ``n0``."""
+    return normal_from_angles(theta[:2], n0), face_residuals(theta, (n0, p, rot, mask))
 
 
 def _geometry_from_theta(theta, n0):
@@ -296,8 +307,56 @@ def _joint_fit_one(theta0, n0, p, rot, m2, m3, m4, scales, free):
     return theta, res, r_all
 
 
+@batchable
+def _recentre(theta, n0):
+    """The joint fit ``theta`` about ``n0`` re-expressed about its own normal ``n``.
+
+    **Returns:** ``(theta (8,) with beta = 0, n (3,), hole centre c (3,))``.
+    """
+    geom, c, Rh = _geometry_from_theta(theta, n0)
+    e1, e2 = tangent_basis(geom.n)
+    zero = jnp.zeros((), theta.dtype)
+    return jnp.stack([zero, zero, geom.d, geom.R, geom.L, c @ e1, c @ e2, Rh]), geom.n, c
+
+
+def _outputs(theta, n0):
+    """Reported quantities of a joint fit: ``[R, L, Rh, c (3), n (3)]``."""
+    geom, c, Rh = _geometry_from_theta(theta, n0)
+    return jnp.concatenate([theta[3:5], theta[7:8], c, geom.n])
+
+
+@batchable
+def _outputs_and_jacobian(theta, n0):
+    return _outputs(theta, n0), jax.jacfwd(_outputs)(theta, n0)
+
+
 #: multiplicative starts for the peg length in the joint pooled fit
 L_STARTS = (0.7, 0.85, 1.0, 1.2, 1.45)
+
+#: most samples of each state the joint fit's staged multi-start uses (``None``: all)
+POOL_START_SAMPLES = 256
+#: final properties reuse the last pass's joint fit when the segmentation is unchanged
+REUSE_LAST_FIT = True
+#: peg-length starts of the joint fits of passes >= 4 (warm: from the previous pass's fit)
+WARM_L_STARTS = (1.0,)
+
+
+def spread_indices(mask: np.ndarray, k: int) -> np.ndarray:
+    """Indices of at most ``k`` true entries of ``mask``, evenly spread over their order."""
+    idx = np.flatnonzero(mask)
+    return idx if idx.size <= k else idx[(np.arange(k) * idx.size) // k]
+
+
+def _state_subsets(poses: Poses, sels, k: int):
+    """Poses of at most ``k`` spread samples of each state in ``sels`` (3 masks), in
+    ``3 k`` slots, with the masks of the slots: ``(p (3k, 3), rot (3k, 3, 3), masks)``."""
+    idx = np.zeros(3 * k, int)
+    masks = [np.zeros(3 * k, bool) for _ in sels]
+    for j, m in enumerate(sels):
+        sub = spread_indices(m, k)
+        idx[j * k : j * k + sub.size] = sub
+        masks[j][j * k : j * k + sub.size] = True
+    return jnp.asarray(poses.p[idx]), jnp.asarray(poses.rot[idx]), masks
 
 
 def _plausible(th, prev, check_rh: bool = True) -> bool:
@@ -313,11 +372,15 @@ def _plausible(th, prev, check_rh: bool = True) -> bool:
     return bool(5e-4 < R < 0.05 and 5e-3 < L < 1.0 and rh_ok and moved < 0.02 and plane_ok)
 
 
-def pool_joint(poses: Poses, n0, theta0, sel2, sel3, sel4, sigma, rounds: int = 4, k: float = 4.0):
+def pool_joint(
+    poses: Poses, n0, theta0, sel2, sel3, sel4, sigma, rounds: int = 4, k: float = 4.0, l_starts=L_STARTS
+):
     """Robust joint pooled fit of plane, peg and hole over the segmented samples.
 
-    Alternates LM with trimming (residuals beyond ``k`` robust sigmas of their
-    state are dropped) and re-estimating each state's residual scale.
+    A staged fit from each of the peg-length starts ``theta0[4] * l_starts`` picks the
+    start (all of :data:`L_STARTS` again when none of ``l_starts`` gives a plausible
+    fit); then LM alternates with trimming (residuals beyond ``k`` robust sigmas of
+    their state are dropped) and re-estimating each state's residual scale.
     **Returns:** ``(theta (8,), LMResult, scales (3,), inlier masks (3, N))``.
     """
     p = jnp.asarray(poses.p)
@@ -334,37 +397,50 @@ def pool_joint(poses: Poses, n0, theta0, sel2, sel3, sel4, sigma, rounds: int = 
     #    the wall contacts and the inserted samples (whose bottom centres stay
     #    within the clearance of the axis), plane and R held; B) the plane and R
     #    from the face samples; D) everything jointly.
-    none = np.zeros(N, bool)
     check_rh = bool(sels[1].sum() >= 8)
+    # The staged multi-start only has to find the basin of the minimum; it runs on at
+    # most POOL_START_SAMPLES evenly spread samples of each state (a fixed size, so its
+    # cost does not grow with the trial), the trimmed fits below on every sample.
+    ps, rots, ssels = p, rot, sels
+    if POOL_START_SAMPLES is not None and N > 3 * POOL_START_SAMPLES:
+        ps, rots, ssels = _state_subsets(poses, sels, POOL_START_SAMPLES)
+    none = np.zeros(ps.shape[0], bool)
     stages = []
     if sels[1].sum() + sels[2].sum() >= 8:
-        stages.append(((5, 6), (none, none, sels[2]) if sels[2].sum() >= 8 else (none, sels[1], none)))
+        stages.append(((5, 6), (none, none, ssels[2]) if sels[2].sum() >= 8 else (none, ssels[1], none)))
     if sels[1].sum() >= 8:
-        stages.append(((5, 6, 7), (none, sels[1], sels[2])))
-        stages.append(((4, 5, 6, 7), (none, sels[1], sels[2])))
+        stages.append(((5, 6, 7), (none, ssels[1], ssels[2])))
+        stages.append(((4, 5, 6, 7), (none, ssels[1], ssels[2])))
     if sels[0].sum() >= 8:
-        stages.append(((0, 1, 2, 3), (sels[0], none, none)))
+        stages.append(((0, 1, 2, 3), (ssels[0], none, none)))
     # several starts in the peg length (the parameter the other fits hinge on);
     # each start runs the stages, then the full fit; the lowest plausible cost wins
-    all_masks = tuple(jnp.asarray(m) for m in inl)
-    starts = np.repeat(theta[None], len(L_STARTS), axis=0)
-    starts[:, 4] *= np.asarray(L_STARTS)
-    for free, masks in stages:
-        th, _, _ = _joint_fit_multi(
-            jnp.asarray(starts), jnp.asarray(n0), p, rot, *(jnp.asarray(m) for m in masks),
-            jnp.asarray(scales), free=free,
-        )
-        th = np.asarray(th)
-        for j in range(len(starts)):
-            if _plausible(th[j], starts[j], check_rh):
-                starts[j] = th[j]
-    th, res_m, _ = _joint_fit_multi(jnp.asarray(starts), jnp.asarray(n0), p, rot, *all_masks, jnp.asarray(scales))
-    th, cost = np.asarray(th), np.asarray(res_m.cost)
-    ok = [j for j in range(len(starts)) if _plausible(th[j], starts[j], check_rh)]
-    if ok:
-        theta = th[min(ok, key=lambda j: cost[j])]
-    if _DEBUG:
-        print("   starts", np.round(th[:, 3:5], 5).tolist(), "cost", np.round(cost, 1).tolist(), "->", np.round(theta, 5))
+    all_masks = tuple(jnp.asarray(m) for m in ssels)
+
+    def best_start(factors):
+        starts = np.repeat(theta[None], len(factors), axis=0)
+        starts[:, 4] *= np.asarray(factors)
+        for free, masks in stages:
+            th, _, _ = _joint_fit_multi(
+                jnp.asarray(starts), jnp.asarray(n0), ps, rots, *(jnp.asarray(m) for m in masks),
+                jnp.asarray(scales), free=free,
+            )
+            th = np.asarray(th)
+            for j in range(len(starts)):
+                if _plausible(th[j], starts[j], check_rh):
+                    starts[j] = th[j]
+        th, res_m, _ = _joint_fit_multi(jnp.asarray(starts), jnp.asarray(n0), ps, rots, *all_masks, jnp.asarray(scales))
+        th, cost = np.asarray(th), np.asarray(res_m.cost)
+        ok = [j for j in range(len(starts)) if _plausible(th[j], starts[j], check_rh)]
+        if _DEBUG:
+            print("   starts", np.round(th[:, 3:5], 5).tolist(), "cost", np.round(cost, 1).tolist())
+        return th[min(ok, key=lambda j: cost[j])] if ok else None
+
+    best = best_start(l_starts)
+    if best is None and tuple(l_starts) != tuple(L_STARTS):
+        best = best_start(L_STARTS)
+    if best is not None:
+        theta = best
     res = None
     for _ in range(rounds):
         th, res, r_all = _joint_fit(
@@ -405,13 +481,7 @@ def properties_from_fit(theta, res, n0, scales_used_counts):
     s2 = 2.0 * float(res.cost) / max(m - P, 1)
     cov = s2 * np.linalg.pinv(J.T @ J)
 
-    def outputs(th):
-        geom, c, Rh = _geometry_from_theta(th, jnp.asarray(n0))
-        return jnp.concatenate([th[3:5], th[7:8], c, geom.n])
-
-    x = jnp.asarray(theta)
-    out = np.asarray(outputs(x))
-    Jo = np.asarray(jax.jacfwd(outputs)(x))
+    out, Jo = (np.asarray(v) for v in _outputs_and_jacobian(jnp.asarray(theta), jnp.asarray(n0)))
     cov_o = Jo @ cov @ Jo.T
     std = np.sqrt(np.clip(np.diag(cov_o), 0.0, None))
     props = {
@@ -559,16 +629,20 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
     converged = False
     g3 = np.zeros(Np)
     erode = int(round(cfg.pool_margin_s / dt))
+    last_fit = None
     for k in range(3, cfg.max_passes + 2):
-        theta, _, scales, _ = pool_joint(
-            poses, n0, theta, *(_erode((path == k) & valid, erode) for k in (1, 2, 3)), sigma
+        # from pass 4 on, theta is the previous pass's joint fit: its own peg length is the
+        # only start (all of L_STARTS again if that fit is not plausible)
+        fit = pool_joint(
+            poses, n0, theta, *(_erode((path == k) & valid, erode) for k in (1, 2, 3)), sigma,
+            l_starts=L_STARTS if k == 3 else WARM_L_STARTS,
         )
+        # the final properties come from the fit to the final segmentation: keep it
+        last_fit = (np.where(valid, path, -1), n0, fit)
+        theta, _, scales, _ = fit
         # re-centre the normal's chart on the new estimate
-        geom, c, Rh = _geometry_from_theta(jnp.asarray(theta), jnp.asarray(n0))
-        n0 = np.asarray(geom.n)
-        e1, e2 = (np.asarray(v) for v in tangent_basis(geom.n))
-        c = np.asarray(c)
-        theta = np.array([0.0, 0.0, float(geom.d), float(geom.R), float(geom.L), c @ e1, c @ e2, float(Rh)])
+        theta, n0, c = (np.asarray(v) for v in _recentre(jnp.asarray(theta), jnp.asarray(n0)))
+        geom = PegPlane(n=jnp.asarray(n0), d=jnp.asarray(theta[2]), R=jnp.asarray(theta[3]), L=jnp.asarray(theta[4]))
         sigma = max(float(scales[0]), 1e-7)
         if k > cfg.max_passes:
             break
@@ -589,7 +663,7 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
             break
         path = new_path
 
-    props, unc = _final_properties(poses, n0, theta, np.where(valid, path, -1), sigma, erode)
+    props, unc = _final_properties(poses, n0, theta, np.where(valid, path, -1), sigma, erode, last_fit)
     timings["total_s"] = time.perf_counter() - t0
 
     to_samples = poses.sample_to_pose
@@ -647,9 +721,17 @@ def _erode(mask: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
-def _final_properties(poses, n0, theta, path, sigma, erode=0):
-    sel2, sel3, sel4 = (_erode(path == k, erode) for k in (1, 2, 3))
-    theta, res, scales, inl = pool_joint(poses, n0, theta, sel2, sel3, sel4, sigma)
+def _final_properties(poses, n0, theta, path, sigma, erode=0, last_fit=None):
+    """Properties and uncertainties from the joint pooled fit to segmentation ``path``
+    (0-based states, -1 for padding). ``last_fit = (path, n0, pool_joint result)`` of
+    the last pass is used as it is when its segmentation is ``path`` (refitting the same
+    samples from that fit's own solution only repeats it)."""
+    if REUSE_LAST_FIT and last_fit is not None and np.array_equal(last_fit[0], path):
+        n0 = last_fit[1]
+        theta, res, scales, inl = last_fit[2]
+    else:
+        sel2, sel3, sel4 = (_erode(path == k, erode) for k in (1, 2, 3))
+        theta, res, scales, inl = pool_joint(poses, n0, theta, sel2, sel3, sel4, sigma)
     m = int(inl[0].sum() + inl[1].sum() + 4 * inl[2].sum())
     props, unc = properties_from_fit(theta, res, n0, m)
     unc["residual_scales"] = [float(v) for v in scales]

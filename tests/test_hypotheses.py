@@ -96,3 +96,16 @@ def test_grow_on_subset_recovers_true_face(face_trial):
         # and fits them as well as the growth on every inlier does
         rms, rms_all = (np.sqrt(np.mean(v[h][face] ** 2)) for v in (g, g_all))
         assert rms < 1.1 * rms_all
+
+
+@pytest.mark.parametrize("n_true", [0, 5, 16, 40, 200])
+def test_pool_subset_indices_match_growth_subset(n_true):
+    """segment.spread_indices (numpy, the joint fit's multi-start subset) picks the same
+    samples as the growth rounds' spread_subset (jax)."""
+    from contactjax.segment import spread_indices
+
+    rng = np.random.default_rng(100 + n_true)
+    mask = np.zeros(300, bool)
+    mask[rng.choice(300, n_true, replace=False)] = True
+    idx, used = (np.asarray(v) for v in spread_subset(jnp.asarray(mask), 16))
+    np.testing.assert_array_equal(spread_indices(mask, 16), idx[used])
