@@ -17,6 +17,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import contacts, facefit
+from .chunking import map_rows
 from .lockstep import batchable
 from .geometry import normal_from_angles, safe_sqrt, tangent_basis
 from .io import Trial
@@ -416,8 +417,10 @@ def fit_face_windows(win: Windows, max_iter: int = 30, method: str = "lm5"):
         res, normals, rms = _fit_face_varpro_batch(win.p, win.rot, win.mask)
         fit = WindowFit(theta=res.x, rms=rms, cond=res.cond, status=res.status, iterations=res.iterations)
         return fit, normals
-    res, n0, rms = jax.vmap(lambda p, r, m: fit_face_window(p, r, m, max_iter, method))(
-        win.p, win.rot, win.mask
+    # chunks of ROW_CHUNK windows: a long trial's fits would hold every lane's LM
+    # intermediates at once (~25 kB a window: 1.3 GB for 50,000)
+    res, n0, rms = map_rows(
+        lambda p, r, m: fit_face_window(p, r, m, max_iter, method), (win.p, win.rot, win.mask)
     )
     normals = jax.vmap(normal_from_angles)(res.x[:, :2], n0)
     fit = WindowFit(theta=res.x, rms=rms, cond=res.cond, status=res.status, iterations=res.iterations)
@@ -489,7 +492,7 @@ def fit_hole_windows(win: Windows, geom: PegPlane, rh_ratio: float = 0.97, max_i
         )
         return r3, _rms(r3.cost, m, 3), r4, _rms(r4.cost, 2 * m, 2)
 
-    r3, rms3, r4, rms4 = jax.vmap(one)(win.p, win.rot, win.mask)
+    r3, rms3, r4, rms4 = map_rows(one, (win.p, win.rot, win.mask))  # bounded memory, as the face fit
     f3 = WindowFit(theta=r3.x, rms=rms3, cond=r3.cond, status=r3.status, iterations=r3.iterations)
     f4 = WindowFit(theta=r4.x, rms=rms4, cond=r4.cond, status=r4.status, iterations=r4.iterations)
     return f3, f4

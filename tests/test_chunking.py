@@ -44,3 +44,33 @@ def test_map_rows_loops_over_chunks_only_above_the_chunk_size():
 def test_map_rows_needs_arrays():
     with pytest.raises(ValueError, match="no arrays"):
         map_rows(lambda: 0, ())
+
+
+def _kernel_bytes(fn, W, M=25, **static):
+    """XLA's temp + output bytes of ``fn`` compiled for W windows of M samples (compile only)."""
+    from contactjax import estimate
+
+    win = estimate.Windows(
+        p=jax.ShapeDtypeStruct((W, M, 3), jnp.float64),
+        rot=jax.ShapeDtypeStruct((W, M, 3, 3), jnp.float64),
+        mask=jax.ShapeDtypeStruct((W, M), jnp.bool_),
+    )
+    args = (win,)
+    if fn is estimate.fit_hole_windows.raw:
+        s = jax.ShapeDtypeStruct((), jnp.float64)
+        args = (win, estimate.PegPlane(n=jax.ShapeDtypeStruct((3,), jnp.float64), d=s, R=s, L=s))
+    ma = jax.jit(fn, static_argnames=tuple(static)).lower(*args, **static).compile().memory_analysis()
+    return ma.temp_size_in_bytes + ma.output_size_in_bytes
+
+
+@pytest.mark.parametrize("name", ["fit_face_windows", "fit_hole_windows"])
+def test_window_fit_memory_is_bounded_in_the_window_count(name):
+    """Peak working memory of the window fits stays that of ROW_CHUNK windows: 5x the windows
+    (a long trial) may add only the inputs and outputs, not every lane's LM intermediates."""
+    from contactjax import estimate
+    from contactjax.chunking import ROW_CHUNK
+
+    fn = getattr(estimate, name).raw
+    small = _kernel_bytes(fn, ROW_CHUNK)
+    large = _kernel_bytes(fn, 5 * ROW_CHUNK)
+    assert large < 2.0 * small, (name, small / 2**20, large / 2**20)
