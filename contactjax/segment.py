@@ -137,14 +137,37 @@ def _decode(obs, obs_mask, table, log_init, log_trans, length=None, state_of=Non
     :func:`task.expand_min_duration`); the path is returned in states.
     """
     em = task.GaussianEmissions.from_table(table)
-    cols = np.arange(em.means.shape[0]) if state_of is None else np.asarray(state_of)
+    K = em.means.shape[0]
+    m = 1 if state_of is None else len(state_of) // K
+    if m > 1 and np.array_equal(state_of, np.repeat(np.arange(K), m)):
+        # the duration-expanded chain, decoded from its 4-state form with the structured
+        # decoder: the dense chain's path, at O(K m) instead of O((K m)^2) work per step
+        li4, lt4 = _collapse_min_duration(np.asarray(log_init), np.asarray(log_trans), K, m)
+        le, mask = _log_emissions(jnp.asarray(obs), jnp.asarray(obs_mask), em.means, em.log_scales, jnp.arange(K))
+        path, _ = _viterbi_md(jnp.asarray(li4), jnp.asarray(lt4), le, mask, length, min_duration=m)
+        return np.asarray(path)
+    cols = np.arange(K) if state_of is None else np.asarray(state_of)
     le, mask = _log_emissions(jnp.asarray(obs), jnp.asarray(obs_mask), em.means, em.log_scales, jnp.asarray(cols))
     path, _ = _viterbi(jnp.asarray(log_init), jnp.asarray(log_trans), le, mask, length)
     path = np.asarray(path)
     return path if state_of is None else np.asarray(state_of)[path]
 
 
+def _collapse_min_duration(log_init_e, log_trans_e, K: int, m: int):
+    """The (K,) and (K, K) log matrices that :func:`task.expand_min_duration` expanded
+    (its entries are copies of them, so this is exact)."""
+    last = np.arange(K) * m + m - 1
+    lt = log_trans_e[np.ix_(last, np.arange(K) * m)]
+    lt[np.arange(K), np.arange(K)] = log_trans_e[last, last]
+    return log_init_e[last], lt
+
+
 _viterbi = batchable(hmm.viterbi)
+
+
+@batchable(static_argnames=("min_duration",))
+def _viterbi_md(log_init, log_trans, log_emis, mask, length, min_duration: int):
+    return hmm.viterbi_min_duration(log_init, log_trans, log_emis, min_duration, mask, length)
 
 
 @batchable
