@@ -9,7 +9,7 @@ What it measures (one run, same machine, ratios in the same run):
    ``--baseline`` trials is the baseline, timed in the same run.
 2. ``--long``: one trial of ``--long-samples`` samples at ``--long-rate`` Hz analysed
    in a fresh subprocess: wall time and the process's peak resident memory
-   (``ru_maxrss``), so the figure is that trial's alone.
+   (VmHWM from ``/proc/self/status``), so the figure is that trial's alone.
 
 Trials are simulated (likely sequences repeated to fill the duration); beyond
 ``--distinct`` trials, copies get fresh measurement noise so no two are equal.
@@ -95,19 +95,27 @@ def time_batch(folder: Path, out: Path, devices, chunk: int) -> float:
     return dt
 
 
+# Peak memory is this process's VmHWM (/proc/self/status), not ru_maxrss: Linux keeps
+# ru_maxrss across fork + exec, so a child of a large benchmark process reports the
+# parent's resident size (1.9 GB "while loading" a 64 MB trial).
 LONG_CHILD = """
-import resource, sys, time, json
+import sys, time, json
 import numpy as np
 from contactjax import analyze, load_trial
+def hwm_mb():
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
 tr = load_trial({path!r})
-rss_data = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+rss_data = hwm_mb()
 t0 = time.perf_counter()
 res = analyze(tr)
 dt = time.perf_counter() - t0
 acc = float(np.mean(res.states == tr.state))
 print(json.dumps({{"samples": int(tr.t.shape[0]), "seconds": dt,
-                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                  "rss_after_loading_mb": rss_data / 1024, "raw_accuracy": acc,
+                  "peak_rss_mb": hwm_mb(),
+                  "rss_after_loading_mb": rss_data, "raw_accuracy": acc,
                   "timings": res.timings}}))
 """
 
