@@ -20,6 +20,33 @@ import jax.numpy as jnp
 ROW_CHUNK = 4096
 
 
+def map_blocks(fn: Callable[..., Any], xs: tuple, block: int) -> Any:
+    """``fn(*xs)`` computed ``block`` rows at a time: ``fn`` takes and returns whole blocks.
+
+    For functions written for a batch of rows (the batched Viterbi, the face fit's SIMD
+    lanes) whose working set should stay that of ``block`` rows. At most ``block`` rows:
+    one plain call. Otherwise the rows are padded (repeating the last row) to a multiple
+    of ``block``, ``jax.lax.map`` runs ``fn`` block by block, and the pad is cropped.
+
+    **Returns:** ``fn``'s pytree with leading dimension N (the rows of ``xs``).
+    """
+    leaves = jax.tree_util.tree_leaves(xs)
+    if not leaves:
+        raise ValueError("map_blocks: xs holds no arrays")
+    n = leaves[0].shape[0]
+    if n <= block:
+        return fn(*xs)
+    n_blocks = -(-n // block)
+    pad = n_blocks * block - n
+
+    def padded(x):
+        x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)], axis=0) if pad else x
+        return x.reshape((n_blocks, block) + x.shape[1:])
+
+    out = jax.lax.map(lambda b: fn(*b), jax.tree_util.tree_map(padded, xs))
+    return jax.tree_util.tree_map(lambda y: y.reshape((n_blocks * block,) + y.shape[2:])[:n], out)
+
+
 def map_rows(fn: Callable[..., Any], xs: tuple, chunk: int = ROW_CHUNK) -> Any:
     """``jax.vmap(fn)(*xs)``, computed ``chunk`` rows at a time when there are more.
 
@@ -31,17 +58,6 @@ def map_rows(fn: Callable[..., Any], xs: tuple, chunk: int = ROW_CHUNK) -> Any:
     **Returns:** the pytree ``vmap`` would return, leading dimension N. Rows past N
     (the last chunk is padded by repeating the last row) are computed and dropped.
     """
-    leaves = jax.tree_util.tree_leaves(xs)
-    if not leaves:
+    if not jax.tree_util.tree_leaves(xs):
         raise ValueError("map_rows: xs holds no arrays")
-    n = leaves[0].shape[0]
-    if n <= chunk:
-        return jax.vmap(fn)(*xs)
-    n_chunks = -(-n // chunk)
-    pad = n_chunks * chunk - n
-
-    def padded(x):
-        return jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)], axis=0) if pad else x
-
-    out = jax.lax.map(lambda row: fn(*row), jax.tree_util.tree_map(padded, xs), batch_size=chunk)
-    return jax.tree_util.tree_map(lambda y: y[:n], out)
+    return map_blocks(jax.vmap(fn), xs, chunk)

@@ -30,6 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from .chunking import map_blocks
+
 #: Candidate normals of the initial scan and the cap's half-angle (deg) around ``-mean(a)``.
 GRID_POINTS, GRID_DEG = 128, 30.0
 #: Newton starts (the best grid normals that are local minima of the scan) and iterations per
@@ -333,20 +335,9 @@ def fit_face_batch(
     ``accepted`` (accepted Newton steps of the kept start), ``converged`` (bool: positive
     definite Hessian and Newton decrement below 1e-10 of the cost), ``finite`` (bool).
     """
-    W = mask.shape[0]
     kw = dict(grid_points=grid_points, grid_deg=grid_deg, starts=starts, iters=iters, radius0=radius0,
               local_minima=local_minima, prune=prune)
-    if W <= chunk:
-        return _fit_face_lanes(p, rot, mask, **kw)
-    k = -(-W // chunk)
-    pad = k * chunk - W
-
-    def padded(x):
-        x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]) if pad else x
-        return x.reshape((k, chunk) + x.shape[1:])
-
-    out = jax.lax.map(lambda a: _fit_face_lanes(*a, **kw), (padded(p), padded(rot), padded(mask)))
-    return jax.tree_util.tree_map(lambda x: x.reshape((k * chunk,) + x.shape[2:])[:W], out)
+    return map_blocks(lambda *a: _fit_face_lanes(*a, **kw), (p, rot, mask), chunk)
 
 
 def _fit_face_lanes(

@@ -46,6 +46,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from .chunking import map_blocks
+
 __all__ = [
     "viterbi",
     "forward",
@@ -574,19 +576,6 @@ def _argmax_chain(scores):
     return best, arg
 
 
-def _batch_blocks(fn, arrays, B: int, block: int):
-    """Apply ``fn`` to batch blocks of ``block`` trials (``lax.map``); pads B up and crops."""
-    nb = -(-B // block)
-    pad = nb * block - B
-
-    def padded(x):
-        x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)], axis=0) if pad else x
-        return x.reshape((nb, block) + x.shape[1:])
-
-    out = jax.lax.map(fn, tuple(padded(a) for a in arrays))
-    return jax.tree_util.tree_map(lambda y: y.reshape((nb * block,) + y.shape[2:])[:B], out)
-
-
 def _batch_emissions(log_init, log_trans, log_emis, mask, lengths, fn):
     """Batched twin of `_prepare`: (log_init, log_trans, emis (B, T, K), valid (B, T))."""
     log_emis, mask, lengths, _ = _prepare_batch(log_emis, mask, lengths, fn)
@@ -643,8 +632,7 @@ def batched_viterbi(
         )
     trans_to = log_trans.T  # [to, from]
 
-    def block(args):
-        e, v = args  # (b, T, K), (b, T)
+    def block(e, v):  # (b, T, K), (b, T)
         e = jnp.swapaxes(e, 0, 1)  # time-major: each step reads one (b, K) slab
         v = jnp.swapaxes(v, 0, 1)
 
@@ -671,7 +659,7 @@ def batched_viterbi(
         path = jnp.concatenate([prev, last[None]], axis=0)
         return jnp.swapaxes(path, 0, 1), jnp.max(delta_last, axis=1)
 
-    return _batch_blocks(block, (emis, valid), B, min(VITERBI_BLOCK, B))
+    return map_blocks(block, (emis, valid), VITERBI_BLOCK)
 
 
 def _min_duration_core(log_init, log_trans, emis, valid, m: int):
@@ -788,10 +776,10 @@ def batched_viterbi_min_duration(
     if K < 2 or K > 127:
         raise ValueError(f"batched_viterbi_min_duration: need 2 <= K <= 127 states, got K = {K}.")
 
-    def block(args):
-        return _min_duration_core(log_init, log_trans, args[0], args[1], m)
+    def block(e, v):
+        return _min_duration_core(log_init, log_trans, e, v, m)
 
-    paths, lps = _batch_blocks(block, (emis, valid), B, min(VITERBI_BLOCK, B))
+    paths, lps = map_blocks(block, (emis, valid), VITERBI_BLOCK)
     return (paths if substates else paths // m), lps
 
 

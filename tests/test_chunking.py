@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import contactjax  # noqa: F401  (float64)
-from contactjax.chunking import map_rows
+from contactjax.chunking import map_blocks, map_rows
 from contactjax.lm import levenberg_marquardt
 
 
@@ -74,3 +74,14 @@ def test_window_fit_memory_is_bounded_in_the_window_count(name):
     small = _kernel_bytes(fn, ROW_CHUNK)
     large = _kernel_bytes(fn, 5 * ROW_CHUNK)
     assert large < 2.0 * small, (name, small / 2**20, large / 2**20)
+
+
+@pytest.mark.parametrize("n,block", [(3, 4), (4, 4), (5, 4), (17, 5)])
+def test_map_blocks_equals_one_call(n, block):
+    """A function of a whole block of rows (each row independent) gives one call's answer,
+    padded and cropped, and loops over blocks only above the block size."""
+    x = np.arange(n * 3, dtype=float).reshape(n, 3) ** 1.5
+    ref = np.cumsum(x, axis=1) - x.mean(axis=1, keepdims=True)
+    got = map_blocks(lambda a: jnp.cumsum(a, axis=1) - a.mean(axis=1, keepdims=True), (jnp.asarray(x),), block)
+    np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-14)
+    assert ("scan" in str(jax.make_jaxpr(lambda v: map_blocks(jnp.sin, (v,), block))(x))) == (n > block)
