@@ -48,7 +48,7 @@ _prelude_devices(sys.argv)
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from contactjax import analyze  # noqa: E402
+from contactjax import AnalysisConfig, analyze  # noqa: E402
 from contactjax.batch import default_chunk, run_batch  # noqa: E402
 from contactjax.io import make_trial, save_trial  # noqa: E402
 from contactjax.lockstep import local_devices  # noqa: E402
@@ -85,9 +85,9 @@ def write_trials(trials, folder: Path):
         save_trial(folder / f"{tr.name}.npz", tr)
 
 
-def time_batch(folder: Path, out: Path, devices, chunk: int) -> float:
+def time_batch(folder: Path, out: Path, devices, chunk: int, config=None) -> float:
     t0 = time.perf_counter()
-    outcomes = run_batch([folder], out, devices=devices, chunk=chunk, progress=False, diagnostics=False)
+    outcomes = run_batch([folder], out, config, devices=devices, chunk=chunk, progress=False, diagnostics=False)
     dt = time.perf_counter() - t0
     bad = [o for o in outcomes if o.status != "ok"]
     if bad:
@@ -141,6 +141,8 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline", type=int, default=4, help="trials in the plain analyze() loop baseline")
     ap.add_argument("--devices", type=int, default=None, help="devices to shard over (CPU: host devices)")
     ap.add_argument("--chunk", type=int, default=None, help="lock-step chunk (default: run_batch's, 1 on the CPU)")
+    ap.add_argument("--grow-method", default="lm", choices=["lm", "newton"],
+                    help="AnalysisConfig.grow_method of every analysis (batch and baseline)")
     ap.add_argument("--long", action="store_true", help="also time one long trial (subprocess, peak RSS)")
     ap.add_argument("--long-samples", type=int, default=1_000_000)
     ap.add_argument("--long-rate", type=float, default=1000.0)
@@ -153,7 +155,9 @@ def main(argv=None) -> int:
         "machine": f"{platform.machine()} {os.cpu_count()} cpus, {platform.system()}",
         "jax": jax.__version__, "backend": jax.default_backend(), "devices": len(devices),
         "trial": f"{args.duration:g} s at {args.rate:g} Hz", "chunk": args.chunk or default_chunk(devices),
+        "grow_method": args.grow_method,
     }
+    cfg = AnalysisConfig(grow_method=args.grow_method)
     print("# bench_batch:", json.dumps(info))
     report: dict = {"info": info, "rows": []}
     with tempfile.TemporaryDirectory(prefix="bench_batch_") as tmp:
@@ -168,24 +172,24 @@ def main(argv=None) -> int:
             warm = tmp / "warm"
             write_trials(trials[: min(max(chunk, 2), n_max)], warm)
             t0 = time.perf_counter()
-            time_batch(warm, tmp / "warm_out", devices, chunk)
+            time_batch(warm, tmp / "warm_out", devices, chunk, cfg)
             t_first = time.perf_counter() - t0
-            t_again = time_batch(warm, tmp / "warm_out2", devices, chunk)
+            t_again = time_batch(warm, tmp / "warm_out2", devices, chunk, cfg)
             compile_s = max(t_first - t_again, 0.0)
             report["compile_s"] = compile_s
             print(f"compile (first minus second run of the warm-up trials): {compile_s:.1f} s")
             # baseline: analyze() one trial after another (its programs compiled first)
             nb = min(args.baseline, n_max)
-            analyze(trials[0])
+            analyze(trials[0], cfg)
             t0 = time.perf_counter()
             for tr in trials[:nb]:
-                analyze(tr)
+                analyze(tr, cfg)
             base_per_trial = (time.perf_counter() - t0) / nb
             report["baseline_s_per_trial"] = base_per_trial
             for n in sizes:
                 folder = tmp / f"n{n}"
                 write_trials(trials[:n], folder)
-                dt = time_batch(folder, tmp / f"out{n}", devices, chunk)
+                dt = time_batch(folder, tmp / f"out{n}", devices, chunk, cfg)
                 row = {"trials": n, "seconds": dt, "trials_per_s": n / dt, "s_per_trial": dt / n,
                        "speedup_vs_loop": base_per_trial / (dt / n)}
                 report["rows"].append(row)

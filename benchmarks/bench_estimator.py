@@ -53,6 +53,7 @@ import scipy
 from scipy.optimize import least_squares
 
 from contactjax import estimate as E
+from contactjax import facefit
 from contactjax.simulate import simulate_many
 
 RH_RATIO = 0.97  # fit_hole_windows default
@@ -470,8 +471,9 @@ def main(argv=None):
     ap.add_argument(
         "--optimistix",
         default="1e-10,1e-14,128;1e-8,1e-8,256;1e-13,1e-18,1024",
-        help="optimistix LevenbergMarquardt settings 'rtol,atol,max_steps;...', one row each; the first is "
-        "the reference of the 'vs optimistix' column",
+        help="optimistix LevenbergMarquardt settings 'rtol,atol,max_steps[,starts];...', one row each; the "
+        "first is the reference of the 'vs optimistix' column. starts > 1: optimistix from that many of "
+        "our own cap-scan start normals (facefit.start_normals), the lowest cost kept",
     )
     ap.add_argument("--out", "--json", dest="json", type=str, default=None, help="write all figures to this JSON file")
     ap.add_argument(
@@ -674,12 +676,13 @@ def main(argv=None):
             for spec in args.optimistix.split(";"):
                 if not spec.strip():
                     continue
-                ox_rtol, ox_atol, ox_steps = (float(v) for v in spec.split(","))
+                fields = [float(v) for v in spec.split(",")]
+                ox_rtol, ox_atol, ox_steps = fields[:3]
                 ox_steps = int(ox_steps)
+                ox_starts = int(fields[3]) if len(fields) > 3 else 1
                 solver = optx.LevenbergMarquardt(rtol=ox_rtol, atol=ox_atol)
 
-                def ox_one(p, rot, mask, solver=solver, ox_steps=ox_steps):
-                    nn, x0 = _face_init_one(p, rot, mask)
+                def ox_solve(nn, x0, p, rot, mask, solver=solver, ox_steps=ox_steps):
                     sol = optx.least_squares(
                         E.face_residuals,
                         solver,
@@ -688,9 +691,32 @@ def main(argv=None):
                         max_steps=ox_steps,
                         throw=False,
                     )
-                    return nn, sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+                    return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
 
-                ox_vm = jax.jit(jax.vmap(ox_one))
+                def ox_one(p, rot, mask):
+                    nn, x0 = _face_init_one(p, rot, mask)
+                    return (nn,) + ox_solve(nn, x0, p, rot, mask)
+
+                def ox_multi(p, rot, mask, ox_starts=ox_starts):
+                    # the same starts as ours (facefit's cap scan), each solved to optimistix's
+                    # tolerance about its own normal, the lowest final cost kept
+                    starts = facefit.start_normals(p, rot, mask, starts=ox_starts)  # (W, S, 3)
+
+                    def per_window(ns, p, rot, mask):
+                        def per_start(nn):
+                            _, lin = E.face_projection(jnp.zeros(2, p.dtype), nn, p, rot, mask)
+                            x0 = jnp.concatenate([jnp.zeros(2, p.dtype), lin])
+                            x, ok, steps = ox_solve(nn, x0, p, rot, mask)
+                            r = E.face_residuals(x, (nn, p, rot, mask))
+                            return x, ok, steps, 0.5 * jnp.dot(r, r)
+
+                        xs, oks, steps, costs = jax.vmap(per_start)(ns)
+                        b = jnp.argmin(jnp.where(jnp.isfinite(costs), costs, jnp.inf))
+                        return ns[b], xs[b], oks[b], jnp.sum(steps)
+
+                    return jax.vmap(per_window)(starts, p, rot, mask)
+
+                ox_vm = jax.jit(jax.vmap(ox_one)) if ox_starts == 1 else jax.jit(ox_multi)
                 o_first, o_med, o_ts, (o_n, o_x, o_ok, o_steps) = timed(
                     lambda ox_vm=ox_vm: ox_vm(win.p, win.rot, win.mask), args.repeats
                 )
@@ -704,6 +730,7 @@ def main(argv=None):
                     rtol=ox_rtol,
                     atol=ox_atol,
                     max_steps=ox_steps,
+                    starts=ox_starts,
                     first_s=o_first,
                     steady_s=o_med,
                     steady_all_s=o_ts,
@@ -778,7 +805,8 @@ def main(argv=None):
     for o in oxs:
         rows.append(
             (
-                f"optimistix LM jit(vmap) (m2) rtol={o['rtol']:g} atol={o['atol']:g} max_steps={o['max_steps']}",
+                f"optimistix LM jit(vmap) (m2) rtol={o['rtol']:g} atol={o['atol']:g} max_steps={o['max_steps']}"
+                + (f", our {o['starts']} scan starts" if o["starts"] > 1 else ""),
                 N,
                 o["first_s"],
                 o["steady_s"],
@@ -861,7 +889,7 @@ def main(argv=None):
     for o in oxs:
         print(
             f"ours face vs optimistix rtol={o['rtol']:g} atol={o['atol']:g} max_steps={o['max_steps']} (same windows, "
-            f"init and model; its quality own {o['quality']['own']['match']:.3f}): {ours_face_fps / o['fits_per_s']:.1f}x "
+            f"{'our ' + str(o['starts']) + ' scan starts' if o['starts'] > 1 else 'init'} and model; its quality own {o['quality']['own']['match']:.3f}): {ours_face_fps / o['fits_per_s']:.1f}x "
             f"(target >= 20x at the same accuracy)"
         )
     print(
@@ -904,7 +932,7 @@ def main(argv=None):
         qo = ox["quality"]["all"]
         print(
             f"  optimistix {ox['version']}: rtol={ox['rtol']:g} atol={ox['atol']:g} max_steps={ox['max_steps']}, "
-            f"init inside the jitted call; all {qo['match']:.3f} (worse {qo['worse']:.3f}, better {qo['better']:.3f}), "
+            f"{'the best of our ' + str(ox['starts']) + ' scan starts (steps summed over them)' if ox['starts'] > 1 else 'init'} inside the jitted call; all {qo['match']:.3f} (worse {qo['worse']:.3f}, better {qo['better']:.3f}), "
             f"own {ox['quality']['own']['match']:.3f} of {ox['quality']['own']['n']}; "
             f"RESULTS.successful {ox['successful']:.3f}; steps median {ox['steps_median']:.0f} max {ox['steps_max']}"
         )

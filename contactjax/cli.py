@@ -305,7 +305,7 @@ def cmd_batch(args) -> int:
     from .readers import load_from_args
     from .segment import AnalysisConfig
 
-    cfg = AnalysisConfig(preset=args.preset, window_s=args.window)
+    cfg = AnalysisConfig(preset=args.preset, window_s=args.window, grow_method=getattr(args, "grow_method", "lm"))
     hmm = None
     if getattr(args, "hmm", None):
         from .hmm_model import load_hmm
@@ -403,6 +403,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", required=True, help="output folder for result JSON files and summary.csv")
     b.add_argument("--preset", default="flexible", choices=["flexible", "rigid"])
     b.add_argument("--window", type=float, default=0.5, help="window length (s)")
+    b.add_argument("--grow-method", default="lm", choices=["lm", "newton"],
+                   help="refit of pass 1's plane hypotheses: 'newton' is ~5x faster there, converged, and "
+                   "can pick a different plane on a near tie (AnalysisConfig.grow_method)")
     b.add_argument("--resume", action="store_true", help="skip trials whose result file exists and is valid")
     b.add_argument("--devices", type=int, default=None,
                    help="devices to shard the trial axis over (default: all local devices; on the CPU "

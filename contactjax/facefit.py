@@ -311,6 +311,64 @@ def _face_jacobian_cond(D: _Data, st, pbar):
     return jnp.where(good, jnp.sqrt(lmax / jnp.where(good, lmin, 1.0)), jnp.inf), md
 
 
+def _window_data(p, rot, mask):
+    """Windows (W, M, ...) as lanes: centred, masked ``_Data``, the centroids pbar (3, W)
+    and the cap centres ``-mean(a)`` (3, W) of the normal scan."""
+    w = mask.T.astype(p.dtype)  # (M, W)
+    a = jnp.moveaxis(rot[..., 2], -1, 0).transpose(0, 2, 1)  # (3, M, W)
+    P = jnp.moveaxis(p, -1, 0).transpose(0, 2, 1)
+    cnt = jnp.maximum(jnp.sum(w, 0), 1.0)
+    pbar = jnp.sum(P * w, axis=1) / cnt  # (3, W)
+    P = jnp.where(w > 0, P - pbar[:, None], 0.0)
+    A = jnp.where(w > 0, a, 0.0)
+    am = jnp.sum(A, axis=1)
+    nc = -am / jnp.sqrt(jnp.maximum(jnp.sum(am * am, 0), 1e-300))
+    nc = jnp.where(jnp.sum(am * am, 0) > 0, nc, jnp.array([0.0, 0.0, 1.0], p.dtype)[:, None])
+    return _Data(P, A, w), pbar, nc
+
+
+def _scan_starts(D: _Data, nc, grid_points: int, grid_deg: float, starts: int, local_minima: bool):
+    """The ``starts`` best normals (3, S, W) of the cap scan, local minima of it first."""
+    f, (ct, c1, c2), (e1, e2) = _grid_costs(D, nc, grid_points, grid_deg)
+    f = jnp.where(jnp.isfinite(f), f, jnp.inf)
+    if local_minima:
+        # starts in distinct basins: grid points no worse than their cap neighbours first
+        nb = jnp.asarray(_cap_neighbours(grid_points, grid_deg))
+        is_min = jnp.all(f[:, None, :] <= f[nb], axis=1)
+        fmax = jnp.max(jnp.where(jnp.isfinite(f), f, 0.0), axis=0)
+        f = f / jnp.maximum(fmax, 1e-300) + jnp.where(is_min, 0.0, 2.0)
+    picks = []
+    for _ in range(starts):
+        k = jnp.argmin(f, axis=0)
+        picks.append(k)
+        f = jnp.where(jnp.arange(grid_points)[:, None] == k[None, :], jnp.inf, f)
+    kk = jnp.stack(picks)  # (S, W)
+    return ct[kk][None] * nc[:, None] + c1[kk][None] * e1[:, None] + c2[kk][None] * e2[:, None]
+
+
+def start_normals(
+    p: Float[Array, "W M 3"],
+    rot: Float[Array, "W M 3 3"],
+    mask: Bool[Array, "W M"],
+    *,
+    grid_points: int = GRID_POINTS,
+    grid_deg: float = GRID_DEG,
+    starts: int = STARTS,
+    local_minima: bool = True,
+    chunk: int = 128,
+) -> Float[Array, "W S 3"]:
+    """The start normals :func:`fit_face_batch` takes from its cap scan, per window:
+    the ``starts`` best of ``grid_points`` unit normals within ``grid_deg`` (deg) of
+    ``-mean(a)``, local minima of the scan first. (For benchmarks: other solvers can
+    be given the same starts.)"""
+
+    def block(p, rot, mask):
+        D, _, nc = _window_data(p, rot, mask)
+        return jnp.transpose(_scan_starts(D, nc, grid_points, grid_deg, starts, local_minima), (2, 1, 0))
+
+    return map_blocks(block, (p, rot, mask), chunk)
+
+
 def fit_face_batch(
     p: Float[Array, "W M 3"],
     rot: Float[Array, "W M 3 3"],
@@ -355,32 +413,10 @@ def _fit_face_lanes(
 ):
     """:func:`fit_face_batch` on one chunk of windows, all lanes at once."""
     W, M = mask.shape
-    w = mask.T.astype(p.dtype)  # (M, W)
-    a = jnp.moveaxis(rot[..., 2], -1, 0).transpose(0, 2, 1)  # (3, M, W)
-    P = jnp.moveaxis(p, -1, 0).transpose(0, 2, 1)
-    cnt = jnp.maximum(jnp.sum(w, 0), 1.0)
-    pbar = jnp.sum(P * w, axis=1) / cnt  # (3, W)
-    P = jnp.where(w > 0, P - pbar[:, None], 0.0)
-    A = jnp.where(w > 0, a, 0.0)
-    D = _Data(P, A, w)
-    am = jnp.sum(A, axis=1)
-    nc = -am / jnp.sqrt(jnp.maximum(jnp.sum(am * am, 0), 1e-300))
-    nc = jnp.where(jnp.sum(am * am, 0) > 0, nc, jnp.array([0.0, 0.0, 1.0], p.dtype)[:, None])
-    f, (ct, c1, c2), (e1, e2) = _grid_costs(D, nc, grid_points, grid_deg)
-    f = jnp.where(jnp.isfinite(f), f, jnp.inf)
-    if local_minima:
-        # starts in distinct basins: grid points no worse than their cap neighbours first
-        nb = jnp.asarray(_cap_neighbours(grid_points, grid_deg))
-        is_min = jnp.all(f[:, None, :] <= f[nb], axis=1)
-        fmax = jnp.max(jnp.where(jnp.isfinite(f), f, 0.0), axis=0)
-        f = f / jnp.maximum(fmax, 1e-300) + jnp.where(is_min, 0.0, 2.0)
-    picks = []
-    for _ in range(starts):
-        k = jnp.argmin(f, axis=0)
-        picks.append(k)
-        f = jnp.where(jnp.arange(grid_points)[:, None] == k[None, :], jnp.inf, f)
-    kk = jnp.stack(picks)  # (S, W)
-    n0 = ct[kk][None] * nc[:, None] + c1[kk][None] * e1[:, None] + c2[kk][None] * e2[:, None]  # (3, S, W)
+    D, pbar, nc = _window_data(p, rot, mask)
+    P, A, w = D.P, D.A, D.w
+    n0 = _scan_starts(D, nc, grid_points, grid_deg, starts, local_minima)  # (3, S, W)
+
     def lanes(S):
         return _Data(
             jnp.broadcast_to(P[:, :, None], (3, M, S, W)).reshape(3, M, S * W),

@@ -21,13 +21,19 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from . import facefit
 from .estimate import face_residuals
-from .geometry import normal_from_angles
+from .geometry import angles_from_normal, normal_from_angles
 from .lm import levenberg_marquardt
 from .lockstep import batchable
 
 #: most inliers a growth round refits to (``None``: all of them)
 N_FIT = 256
+#: growth refits: ``"newton"`` (projected exact-Newton steps over the normal, as
+#: :mod:`contactjax.facefit`) or ``"lm"`` (Levenberg–Marquardt on all five parameters)
+GROW_METHODS = ("newton", "lm")
+#: exact-Newton iterations of one ``"newton"`` growth round
+NEWTON_ITERS = 8
 
 
 def spread_subset(mask: Bool[Array, " N"], k: int):
@@ -68,7 +74,55 @@ def _grow_one(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, k_in:
     return theta, g
 
 
-@batchable(static_argnames=("rounds", "max_iter", "n_fit"))
+def _face_gaps_lanes(n, d, R, L, p, a):
+    """Face gaps (N, H) of H planes/pegs (n (H, 3), d, R, L (H,)) at every sample."""
+    y = p @ n.T
+    u = a @ n.T
+    q = 1.0 - u * u
+    pos = q > 1e-30
+    s = jnp.where(pos, jnp.sqrt(jnp.where(pos, q, 1.0)), 0.0)
+    return y + L * u - d - R * s, u
+
+
+def _grow_newton(theta, n0, p, rot, valid, sigma, rounds: int, iters: int, k_in: float, n_fit: int):
+    """All hypotheses at once (lanes): inliers on every sample, then :func:`facefit._newton`
+    on the normal with (d, R, L) solved exactly, on at most ``n_fit`` spread inliers."""
+    a = rot[:, :, 2]
+    n = jax.vmap(normal_from_angles)(theta[:, :2], n0)
+    lin = (theta[:, 2], theta[:, 3], theta[:, 4])
+    k = min(n_fit, p.shape[0])
+
+    def body(_, c):
+        n, (d, R, L) = c
+        g, u = _face_gaps_lanes(n, d, R, L, p, a)
+        inl = (jnp.abs(g) < k_in * sigma) & valid[:, None] & (-u > 0.5)
+        idx, used = jax.vmap(lambda m: spread_subset(m, k), in_axes=1)(inl)  # (H, k)
+        w = used.T.astype(p.dtype)  # (k, H)
+        P = jnp.moveaxis(p[idx], -1, 0)  # (3, H, k)
+        A = jnp.moveaxis(a[idx], -1, 0)
+        P, A = P.transpose(0, 2, 1), A.transpose(0, 2, 1)  # (3, k, H)
+        cnt = jnp.maximum(jnp.sum(w, 0), 1.0)
+        pbar = jnp.sum(P * w, axis=1) / cnt
+        P = jnp.where(w > 0, P - pbar[:, None], 0.0)
+        A = jnp.where(w > 0, A, 0.0)
+        out = facefit._newton(facefit._Data(P, A, w), n.T, iters, facefit.RADIUS0)
+        n_new = out["n"].T
+        d_new = out["d"] + jnp.sum(out["n"] * pbar, axis=0)
+        ok = (
+            jnp.all(jnp.isfinite(n_new), axis=1) & jnp.isfinite(d_new) & jnp.isfinite(out["R"])
+            & jnp.isfinite(out["L"]) & (jnp.sum(used, axis=1) >= 5)
+        )
+        n_new = jnp.where(ok[:, None], n_new, n)
+        lin_new = tuple(jnp.where(ok, x, x0) for x, x0 in zip((d_new, out["R"], out["L"]), (d, R, L)))
+        return n_new, lin_new
+
+    n, (d, R, L) = jax.lax.fori_loop(0, rounds, body, (n, lin))
+    g, _ = _face_gaps_lanes(n, d, R, L, p, a)
+    beta = jax.vmap(angles_from_normal)(n, n0)
+    return jnp.concatenate([beta, jnp.stack([d, R, L], axis=1)], axis=1), g.T
+
+
+@batchable(static_argnames=("rounds", "max_iter", "n_fit", "method"))
 def grow_face_hypotheses(
     theta: Float[Array, "H 5"],
     n0: Float[Array, "H 3"],
@@ -80,6 +134,7 @@ def grow_face_hypotheses(
     max_iter: int = 30,
     k_in: float = 3.0,
     n_fit: int | None = N_FIT,
+    method: str = "lm",
 ):
     """Grow each face hypothesis (a window fit) over the whole trial.
 
@@ -89,8 +144,19 @@ def grow_face_hypotheses(
     points into, as an inlier and refits the plane, R and L by LM (``max_iter``)
     to at most ``n_fit`` of them (``None``: all).
 
+    ``method="newton"`` refits by exact-Newton steps on the normal's two angles with
+    (d, R, L) solved exactly (:mod:`contactjax.facefit`, ``NEWTON_ITERS`` per round, all
+    hypotheses in SIMD lanes); ``max_iter`` then does not apply and ``n_fit=None`` is
+    not allowed.
+
     **Returns:** ``(theta (H, 5), face gaps (H, N) m)`` of the grown hypotheses.
     """
+    if method not in GROW_METHODS:
+        raise ValueError(f"method must be one of {GROW_METHODS}, got {method!r}")
+    if method == "newton":
+        if n_fit is None:
+            raise ValueError("method='newton' refits to a spread subset: n_fit must be an int")
+        return _grow_newton(theta, n0, p, rot, valid, sigma, rounds, NEWTON_ITERS, k_in, n_fit)
     return jax.vmap(
         lambda th, n: _grow_one(th, n, p, rot, valid, sigma, rounds, max_iter, k_in, n_fit)
     )(theta, n0)

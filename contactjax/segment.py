@@ -36,7 +36,7 @@ from .estimate import (
     sliding_min,
 )
 from .geometry import normal_from_angles, safe_sqrt, tangent_basis
-from .hypotheses import grow_face_hypotheses
+from .hypotheses import GROW_METHODS, grow_face_hypotheses
 from .io import Trial, check_trial
 from .lm import levenberg_marquardt
 from .lockstep import batchable
@@ -58,6 +58,12 @@ class AnalysisConfig:
     - `max_passes`: passes in all (>= 2); iteration stops early when the segmentation is unchanged.
     - `rh_ratio`: prior peg/hole radius ratio used before the hole is estimated.
     - `pool_margin_s`: samples this close (s) to a segment's ends are left out of the pooled fits.
+    - `lm_iterations`: Levenberg–Marquardt budget of one window fit.
+    - `grow_method`: how pass 1's plane hypotheses are refitted as they grow over the
+      trial: ``"lm"`` (Levenberg–Marquardt on plane, R and L, 30 iterations a round) or
+      ``"newton"`` (exact-Newton steps on the normal with d, R and L solved exactly,
+      all hypotheses at once: ~5x faster, converged, and on 1 of 30 benchmark trials a
+      different plane wins; see benchmarks/README.md).
     """
 
     window_s: float = 0.5
@@ -70,6 +76,7 @@ class AnalysisConfig:
     max_passes: int = 5
     rh_ratio: float = 0.97
     lm_iterations: int = 30
+    grow_method: str = "lm"
 
     def __post_init__(self):
         _check_config(self)
@@ -109,6 +116,8 @@ def _check_config(cfg) -> None:
         bad("rh_ratio", "must be below 1 (peg radius / hole radius)")
     if not cfg.cond_max > 1:
         bad("cond_max", "must exceed 1 (condition numbers are >= 1)")
+    if cfg.grow_method not in GROW_METHODS:
+        bad("grow_method", f"is not one of {GROW_METHODS}")
     if cfg.preset not in ("flexible", "rigid"):
         bad("preset", "is not a transition preset (use 'flexible' or 'rigid')")
     for key, lo in (("max_passes", 2), ("lm_iterations", 1)):
@@ -288,13 +297,20 @@ def _joint_residuals(theta, args):
     locates the hole when the wall was never touched).
     """
     n0, p, rot, m2, m3, m4, scales = args
+    return _state_residuals(theta, n0, ((p, rot, m2), (p, rot, m3), (p, rot, m4)), scales)
+
+
+def _state_residuals(theta, n0, blocks, scales):
+    """:func:`_joint_residuals` with each state's samples in its own block
+    ``(p (M_k, 3), rot (M_k, 3, 3), mask (M_k,))``, k = face, wall, inserted; a block
+    may be empty. **Returns:** ``[g2 / s2 (M_2,), g3 / s3 (M_3,), r4 / s4 (2 M_4,)]``."""
+    (p2, rot2, m2), (p3, rot3, m3), (p4, rot4, m4) = blocks
     geom, c, Rh = _geometry_from_theta(theta, n0)
     n, d, R, L = geom.n, geom.d, geom.R, geom.L
-    g2 = jax.vmap(contacts.face_gap, in_axes=(0, 0, None, None, None, None))(p, rot, n, d, R, L)
-    g3 = jax.vmap(contacts.wall_gap, in_axes=(0, 0, None, None, None, None, None))(p, rot, n, c, R, L, Rh)
+    g2 = jax.vmap(contacts.face_gap, in_axes=(0, 0, None, None, None, None))(p2, rot2, n, d, R, L)
+    g3 = jax.vmap(contacts.wall_gap, in_axes=(0, 0, None, None, None, None, None))(p3, rot3, n, c, R, L, Rh)
     e1, e2 = tangent_basis(n)
-    a = rot[:, :, 2]
-    lb = jax.vmap(contacts.lateral, in_axes=(0, None, None))(p + L * a, n, c)
+    lb = jax.vmap(contacts.lateral, in_axes=(0, None, None))(p4 + L * rot4[:, :, 2], n, c)
     r4 = jnp.stack([lb @ e1, lb @ e2], axis=-1)
     return jnp.concatenate(
         [
@@ -306,15 +322,25 @@ def _joint_residuals(theta, args):
 
 
 @batchable(static_argnames=("free",))
-def _joint_fit(theta0, n0, p, rot, m2, m3, m4, scales, free=tuple(range(8))):
-    """LM on the parameters ``free`` (indices into theta) with the others held."""
-    return _joint_fit_one(theta0, n0, p, rot, m2, m3, m4, scales, free)
+def _joint_fit_blocks(thetas, n0, blocks, scales, free=tuple(range(8))):
+    """LM of the parameters ``free`` on per-state sample blocks (:func:`_state_residuals`)
+    from several starts (first axis of ``thetas``). **Returns:** ``(theta (S, 8), cost (S,))``."""
+    idx = jnp.asarray(free)
+
+    def one(theta0):
+        def fun(x, args):
+            return _state_residuals(theta0.at[idx].set(x), *args)
+
+        res = levenberg_marquardt(fun, theta0[idx], (n0, blocks, scales), max_iter=80)
+        return theta0.at[idx].set(res.x), res.cost
+
+    return jax.vmap(one)(thetas)
 
 
 @batchable(static_argnames=("free",))
-def _joint_fit_multi(thetas, n0, p, rot, m2, m3, m4, scales, free=tuple(range(8))):
-    """:func:`_joint_fit` from several starts at once (vmap over the first axis of ``thetas``)."""
-    return jax.vmap(lambda th: _joint_fit_one(th, n0, p, rot, m2, m3, m4, scales, free))(thetas)
+def _joint_fit(theta0, n0, p, rot, m2, m3, m4, scales, free=tuple(range(8))):
+    """LM on the parameters ``free`` (indices into theta) with the others held."""
+    return _joint_fit_one(theta0, n0, p, rot, m2, m3, m4, scales, free)
 
 
 def _joint_fit_one(theta0, n0, p, rot, m2, m3, m4, scales, free):
@@ -437,23 +463,31 @@ def pool_joint(
     if sels[0].sum() >= 8:
         stages.append(((0, 1, 2, 3), (ssels[0], none, none)))
     # several starts in the peg length (the parameter the other fits hinge on);
-    # each start runs the stages, then the full fit; the lowest plausible cost wins
-    all_masks = tuple(jnp.asarray(m) for m in ssels)
+    # each start runs the stages, then the full fit; the lowest plausible cost wins.
+    # Each state's samples in their own block, so a sample costs only its own state's
+    # residual, and a stage leaves out the states it does not use
+    if ps is p:
+        full = [(p, rot, jnp.asarray(m)) for m in ssels]
+    else:
+        kb = POOL_START_SAMPLES
+        full = [(ps[j * kb : (j + 1) * kb], rots[j * kb : (j + 1) * kb], jnp.asarray(ssels[j][j * kb : (j + 1) * kb]))
+                for j in range(3)]
+    empty = (full[0][0][:0], full[0][1][:0], full[0][2][:0])
+
+    def fit_starts(starts, masks, free):
+        blocks = tuple(b if m is not none else empty for b, m in zip(full, masks))
+        th, cost = _joint_fit_blocks(jnp.asarray(starts), jnp.asarray(n0), blocks, jnp.asarray(scales), free=free)
+        return np.asarray(th), np.asarray(cost)
 
     def best_start(factors):
         starts = np.repeat(theta[None], len(factors), axis=0)
         starts[:, 4] *= np.asarray(factors)
         for free, masks in stages:
-            th, _, _ = _joint_fit_multi(
-                jnp.asarray(starts), jnp.asarray(n0), ps, rots, *(jnp.asarray(m) for m in masks),
-                jnp.asarray(scales), free=free,
-            )
-            th = np.asarray(th)
+            th, _ = fit_starts(starts, masks, free)
             for j in range(len(starts)):
                 if _plausible(th[j], starts[j], check_rh):
                     starts[j] = th[j]
-        th, res_m, _ = _joint_fit_multi(jnp.asarray(starts), jnp.asarray(n0), ps, rots, *all_masks, jnp.asarray(scales))
-        th, cost = np.asarray(th), np.asarray(res_m.cost)
+        th, cost = fit_starts(starts, tuple(ssels), tuple(range(8)))
         ok = [j for j in range(len(starts)) if _plausible(th[j], starts[j], check_rh)]
         if _DEBUG:
             print("   starts", np.round(th[:, 3:5], 5).tolist(), "cost", np.round(cost, 1).tolist())
@@ -593,7 +627,7 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
     if plausible.sum() < 1:
         return _no_contact_result(trial, poses, "no window fits a face contact", cfg, t0)
     sigma0 = float(np.quantile(rms1[plausible], 0.1))
-    ranked = _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half)
+    ranked = _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, grow_method=cfg.grow_method)
     li1 = task.safe_log([0.6, 0.4])
     p_leave = min(0.5, dt / cfg.mean_duration)
     lt1 = task.safe_log([[1 - p_leave, p_leave], [p_leave, 1 - p_leave]])
@@ -793,7 +827,7 @@ def _window_dR(n, L, p, rot, mask):
 _normals_from_angles = batchable(jax.vmap(normal_from_angles))
 
 
-def _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, n_hyp=24):
+def _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, n_hyp=24, grow_method="lm"):
     """Grow the best-fitting windows into whole-trial plane hypotheses and rank them.
 
     Score = samples on the plane (within 3 sigma) minus twice the samples below it
@@ -823,7 +857,9 @@ def _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, n_hyp=24):
     p = jnp.asarray(poses.p)
     rot = jnp.asarray(poses.rot)
     valid = poses.valid if poses.valid is not None else np.ones(p.shape[0], bool)
-    thg, g = grow_face_hypotheses(jnp.asarray(hyp), jnp.asarray(n0), p, rot, jnp.asarray(valid), sigma0)
+    thg, g = grow_face_hypotheses(
+        jnp.asarray(hyp), jnp.asarray(n0), p, rot, jnp.asarray(valid), sigma0, method=grow_method
+    )
     thg, g = np.asarray(thg), np.asarray(g)
     a = poses.rot[:, :, 2]
     normals_g = np.asarray(_normals_from_angles(jnp.asarray(thg[:, :2]), jnp.asarray(n0)))

@@ -45,7 +45,7 @@ _TOP_KEYS = {"task", "analysis", "hmm", "states", "parameters"}
 _TASK_KEYS = {"name", "description", "engine"}
 _ANALYSIS_KEYS = {
     "window_s", "stride_s", "max_rate", "cond_max", "passes", "min_duration",
-    "pool_margin_s", "lm_iterations", "rh_ratio",
+    "pool_margin_s", "lm_iterations", "rh_ratio", "grow_method",
 }
 _HMM_KEYS = {
     "preset", "mean_duration", "likely_share", "likely_next", "forbidden", "matrix",
@@ -64,7 +64,7 @@ class AnalysisSettings:
     """Window, conditioning and pass settings (SI units); defaults equal :class:`segment.AnalysisConfig`'s.
 
     ``stride_s = 0`` means a window centred on every analysis sample.
-    ``rh_ratio`` is used by the built-in peg-in-hole engine only.
+    ``rh_ratio`` and ``grow_method`` are used by the built-in peg-in-hole engine only.
     """
 
     window_s: float = 0.5
@@ -76,6 +76,7 @@ class AnalysisSettings:
     pool_margin_s: float = 0.1
     lm_iterations: int = 30
     rh_ratio: float = 0.97
+    grow_method: str = "lm"
 
 
 @dataclass
@@ -204,6 +205,7 @@ class TaskSpec:
             window_s=a.window_s, max_rate=a.max_rate, cond_max=a.cond_max, preset=self.preset,
             mean_duration=float(md[0]), min_duration=a.min_duration, pool_margin_s=a.pool_margin_s,
             max_passes=a.passes, rh_ratio=a.rh_ratio, lm_iterations=a.lm_iterations,
+            grow_method=a.grow_method,
         )
 
 
@@ -362,6 +364,12 @@ def parse_task(doc: dict, src: str = "<task>", base_dir: Path | None = None) -> 
         if k in a:
             v = _number(src, f"analysis.{k}", a[k], **c)
             kw[k] = int(v) if c.get("integer") else v
+    if "grow_method" in a:
+        from .hypotheses import GROW_METHODS
+
+        if a["grow_method"] not in GROW_METHODS:
+            raise TaskFileError(_msg(src, "analysis.grow_method", f"{a['grow_method']!r} is not one of {GROW_METHODS}"))
+        kw["grow_method"] = a["grow_method"]
     settings = AnalysisSettings(**{**d.__dict__, **kw})
 
     # ---- states and models

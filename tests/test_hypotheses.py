@@ -109,3 +109,74 @@ def test_pool_subset_indices_match_growth_subset(n_true):
     mask[rng.choice(300, n_true, replace=False)] = True
     idx, used = (np.asarray(v) for v in spread_subset(jnp.asarray(mask), 16))
     np.testing.assert_array_equal(spread_indices(mask, 16), idx[used])
+
+
+def test_grow_newton_recovers_true_face(face_trial):
+    tr, poses = face_trial
+    theta, n0, (n, d, R, L) = _starts(tr)
+    N = poses.t.shape[0]
+    sigma = 5e-5
+    args = (theta, n0, jnp.asarray(poses.p), jnp.asarray(poses.rot), jnp.ones(N, bool), sigma)
+    th, g = (np.asarray(v) for v in grow_face_hypotheses(*args, n_fit=64, method="newton"))
+    th_lm, _ = (np.asarray(v) for v in grow_face_hypotheses(*args, n_fit=64))
+    face = np.asarray(tr.state) == 2
+    normals = np.asarray(_normals(jnp.asarray(th[:, :2]), n0))
+    for h in range(2):
+        assert np.degrees(np.arccos(min(1.0, normals[h] @ n))) < 1.0
+        assert abs(th[h, 3] - R) < 0.25 * R and abs(th[h, 4] - L) < 0.03 * L
+        inl = np.abs(g[h]) < 3 * sigma
+        assert np.mean(inl[face]) > 0.95
+        assert np.sum(inl & ~face) < 0.05 * face.sum()
+        # the returned gaps are the face gaps of the returned theta
+        g_ref = np.asarray(estimate.face_residuals(jnp.asarray(th[h]), (n0[h], jnp.asarray(poses.p), jnp.asarray(poses.rot), jnp.ones(N, bool))))
+        np.testing.assert_allclose(g[h], g_ref, rtol=0, atol=1e-12)
+    # both refits land on the same plane and peg
+    np.testing.assert_allclose(th[:, 3:], th_lm[:, 3:], rtol=2e-3)
+
+
+def test_grow_newton_round_is_scipys_minimum(face_trial):
+    """One growth round: the inliers of the start, spread to n_fit, then the Newton refit.
+    scipy's least_squares (lm, tight) on the same samples neither improves on it from its
+    result nor finds a lower minimum from the start."""
+    from scipy.optimize import least_squares
+
+    tr, poses = face_trial
+    theta, n0, _ = _starts(tr)
+    p, rot = jnp.asarray(poses.p), jnp.asarray(poses.rot)
+    N = poses.t.shape[0]
+    sigma, n_fit = 5e-5, 64
+    th, _ = grow_face_hypotheses(theta, n0, p, rot, jnp.ones(N, bool), sigma, rounds=1, n_fit=n_fit, method="newton")
+    th = np.asarray(th)
+    a = np.asarray(poses.rot)[:, :, 2]
+    for h in range(2):
+        args_all = (n0[h], p, rot, jnp.ones(N, bool))
+        g0 = np.asarray(estimate.face_residuals(theta[h], args_all))
+        nrm = np.asarray(normal_from_angles(theta[h, :2], n0[h]))
+        inl = (np.abs(g0) < 3 * sigma) & (-(a @ nrm) > 0.5)
+        idx, used = (np.asarray(v) for v in spread_subset(jnp.asarray(inl), n_fit))
+        idx = idx[used]
+        sub = (n0[h], p[idx], rot[idx], jnp.ones(idx.size, bool))
+
+        def fun(x, sub=sub):
+            return np.asarray(estimate.face_residuals(jnp.asarray(x), sub))
+
+        cost = 0.5 * np.sum(fun(th[h]) ** 2)
+        kw = dict(method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=20000)
+        polish = least_squares(fun, th[h], **kw)
+        fresh = least_squares(fun, np.asarray(theta[h]), **kw)
+        assert polish.cost >= cost * (1 - 1e-8)
+        assert cost <= fresh.cost * (1 + 1e-8)
+
+
+def test_grow_method_errors():
+    th = jnp.zeros((1, 5))
+    n0 = jnp.array([[0.0, 0.0, 1.0]])
+    p, rot = jnp.zeros((8, 3)), jnp.broadcast_to(jnp.eye(3), (8, 3, 3))
+    with pytest.raises(ValueError, match="method must be one of"):
+        grow_face_hypotheses(th, n0, p, rot, jnp.ones(8, bool), 1e-4, method="bfgs")
+    with pytest.raises(ValueError, match="n_fit must be an int"):
+        grow_face_hypotheses(th, n0, p, rot, jnp.ones(8, bool), 1e-4, n_fit=None, method="newton")
+    from contactjax.segment import AnalysisConfig, AnalysisError
+
+    with pytest.raises(AnalysisError, match="key 'grow_method'"):
+        AnalysisConfig(grow_method="bfgs")

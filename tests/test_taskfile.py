@@ -91,6 +91,12 @@ def test_builtin_presets_match_task_module(tmp_path, preset, mean_duration):
         np.testing.assert_array_equal(spec.transition_matrix(dt), task.transition_matrix(preset, dt, mean_duration))
 
 
+def test_grow_method_reaches_the_analysis_config(tmp_path):
+    doc = _doc()
+    doc.setdefault("analysis", {})["grow_method"] = "newton"
+    assert load_task(_write(tmp_path, doc)).analysis_config().grow_method == "newton"
+
+
 def test_explicit_matrix_is_rescaled_to_the_analysis_step(tmp_path):
     doc = _doc()
     doc["task"]["engine"] = "generic"
@@ -165,6 +171,7 @@ BAD = [
     ("built-in engine with per-state durations", _set(["hmm", "mean_duration"], [1.0, 2.0, 2.0, 2.0]), "hmm.mean_duration", "one mean duration"),
     ("built-in engine with another share", _set(["hmm", "likely_share"], 0.5), "hmm.likely_share", "uses 0.7"),
     ("built-in engine with a stride", _set(["analysis", "stride_s"], 0.1), "analysis.stride_s", "every analysis sample"),
+    ("unknown grow method", _set(["analysis", "grow_method"], "bfgs"), "analysis.grow_method", "'bfgs' is not one of"),
 ]
 
 
