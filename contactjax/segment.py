@@ -260,7 +260,9 @@ def pool_face(poses: Poses, sel: np.ndarray, n_init, R_init, L_init):
     Ls = np.concatenate([L_init * np.geomspace(0.4, 2.5, 12), np.geomspace(0.02, 0.6, 12)])
     starts = np.repeat(theta0[None], len(Ls), axis=0)
     starts[:, 4] = Ls
-    ths, costs = (np.asarray(v) for v in _face_profile_L(jnp.asarray(starts), n0, p, rot, jnp.asarray(sel)))
+    # on the selected samples only (a block padded to block_size): the masked rest adds nothing
+    (pb, rotb, mb), = sample_blocks(poses.p, poses.rot, [sel], poses.p.shape[0])
+    ths, costs = (np.asarray(v) for v in _face_profile_L(jnp.asarray(starts), n0, pb, rotb, mb))
     ok = np.isfinite(costs) & (ths[:, 3] > 0) & (ths[:, 3] < 0.05)
     if ok.any():
         theta0 = ths[np.flatnonzero(ok)[np.argmin(costs[ok])]]
@@ -337,23 +339,14 @@ def _joint_fit_blocks(thetas, n0, blocks, scales, free=tuple(range(8))):
     return jax.vmap(one)(thetas)
 
 
-@batchable(static_argnames=("free",))
-def _joint_fit(theta0, n0, p, rot, m2, m3, m4, scales, free=tuple(range(8))):
-    """LM on the parameters ``free`` (indices into theta) with the others held."""
-    return _joint_fit_one(theta0, n0, p, rot, m2, m3, m4, scales, free)
-
-
-def _joint_fit_one(theta0, n0, p, rot, m2, m3, m4, scales, free):
-    idx = jnp.asarray(free)
-
-    def fun(x, args):
-        return _joint_residuals(theta0.at[idx].set(x), args)
-
-    res = levenberg_marquardt(fun, theta0[idx], (n0, p, rot, m2, m3, m4, scales), max_iter=80)
-    theta = theta0.at[idx].set(res.x)
-    ones = jnp.ones(m2.shape, bool)
-    r_all = _joint_residuals(theta, (n0, p, rot, ones, ones, ones, jnp.ones(3)))
-    return theta, res, r_all
+@batchable
+def _joint_fit_trim(theta0, n0, blocks, scales, p, rot):
+    """LM of all 8 parameters on per-state blocks (:func:`_state_residuals`); the
+    unscaled residuals ``r_all`` of every sample of ``p, rot`` under the fit."""
+    res = levenberg_marquardt(lambda x, a: _state_residuals(x, *a), theta0, (n0, blocks, scales), max_iter=80)
+    ones = jnp.ones(p.shape[0], bool)
+    r_all = _joint_residuals(res.x, (n0, p, rot, ones, ones, ones, jnp.ones(3)))
+    return res.x, res, r_all
 
 
 @batchable
@@ -388,6 +381,22 @@ POOL_START_SAMPLES = 256
 REUSE_LAST_FIT = True
 #: peg-length starts of the joint fits of passes >= 4 (warm: from the previous pass's fit)
 WARM_L_STARTS = (1.0,)
+
+
+def sample_blocks(p, rot, masks, n: int):
+    """The samples of each mask gathered into its own block: ``n // 2`` slots when they
+    fit, else ``n`` (the trial's padded length). Three states share the trial's samples,
+    so at most one needs ``n``, and a bucket has at most four block layouts to compile.
+    **Returns:** a tuple of ``(p (M_k, 3), rot (M_k, 3, 3), mask (M_k,))``."""
+    out = []
+    for m in masks:
+        idx = np.flatnonzero(m)
+        k = n // 2 if idx.size <= n // 2 else n
+        sel = np.zeros(k, int)
+        sel[: idx.size] = idx
+        used = np.arange(k) < idx.size
+        out.append((p[sel], rot[sel], jnp.asarray(used)))
+    return tuple(out)
 
 
 def spread_indices(mask: np.ndarray, k: int) -> np.ndarray:
@@ -500,9 +509,10 @@ def pool_joint(
         theta = best
     res = None
     for _ in range(rounds):
-        th, res, r_all = _joint_fit(
-            jnp.asarray(theta), jnp.asarray(n0), p, rot,
-            *(jnp.asarray(m) for m in inl), jnp.asarray(scales),
+        # each state's inliers in their own block: a sample costs only its own residual
+        th, res, r_all = _joint_fit_trim(
+            jnp.asarray(theta), jnp.asarray(n0), sample_blocks(poses.p, poses.rot, inl, N),
+            jnp.asarray(scales), p, rot,
         )
         if _DEBUG:
             print("   joint", np.round(np.asarray(th), 5), "scales", scales)
