@@ -321,6 +321,12 @@ def cmd_batch(args) -> int:
 
             jax.distributed.initialize()
         devices = local_devices(args.devices)
+        if len(devices) > 1 and devices[0].platform == "cpu" and (args.chunk or 1) > 1:
+            _error(
+                f"warning: --devices {len(devices)} on the CPU: XLA's CPU runtime has hung sharded "
+                "analyses of full-size trials (60 s at 25 Hz; see benchmarks/README.md, 'A hang seen "
+                "on the CPU'), and host devices share the same cores; one device is the tested default"
+            )
         inputs = args.trials
         if args.distributed:
             import jax

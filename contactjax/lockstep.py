@@ -182,7 +182,14 @@ class Lockstep:
         prog = self._compiled.get(key)
         if prog is None:
             kw = dict(static)
-            prog = jax.jit(jax.vmap(lambda *a: fn(*a, **kw)))
+            body = jax.vmap(lambda *a: fn(*a, **kw))
+            if self.mesh is not None:
+                # each device runs its own shard: under plain jit the partitioner turns a
+                # vmapped while loop's "any lane still running" into a cross-device
+                # all-reduce per iteration, which deadlocked on 2 CPU host devices
+                spec = PartitionSpec("trials")
+                body = jax.shard_map(body, mesh=self.mesh, in_specs=spec, out_specs=spec, check_vma=False)
+            prog = jax.jit(body)
             self._compiled[key] = prog
         return prog
 
