@@ -1,0 +1,88 @@
+"""The joint pooled fit on per-state sample blocks (segment.sample_blocks,
+_state_residuals, _joint_fit_blocks, _joint_fit_trim) against the all-sample masked
+residuals and scipy's least_squares on the same problem."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from contactjax import estimate, segment
+from contactjax.geometry import tangent_basis
+from contactjax.simulate import SimConfig, simulate_trial
+
+
+@pytest.mark.parametrize("counts", [(0, 0, 0), (5, 17, 40), (70, 10, 3), (20, 30, 50)])
+def test_sample_blocks_gather_each_mask_in_order(counts):
+    rng = np.random.default_rng(sum(counts))
+    n = 128
+    owner = rng.permutation(np.repeat([0, 1, 2, 3], [counts[0], counts[1], counts[2], n - sum(counts)]))
+    masks = [owner == k for k in range(3)]
+    p = rng.standard_normal((n, 3))
+    rot = rng.standard_normal((n, 3, 3))
+    blocks = segment.sample_blocks(p, rot, masks, n)
+    for m, (pb, rb, used) in zip(masks, blocks):
+        used = np.asarray(used)
+        assert pb.shape[0] == (n // 2 if m.sum() <= n // 2 else n) == rb.shape[0] == used.shape[0]
+        assert used.sum() == m.sum() and np.all(used[: m.sum()])
+        np.testing.assert_array_equal(np.asarray(pb)[used], p[m])
+        np.testing.assert_array_equal(np.asarray(rb)[used], rot[m])
+
+
+@pytest.fixture(scope="module")
+def segmented():
+    cfg = SimConfig.preset("medium", rate=25.0, sequence="likely", contact_point="fixed")
+    tr = simulate_trial(np.random.default_rng(5), cfg, name="blocks")
+    poses = estimate.prepare_poses(tr)
+    state = np.asarray(tr.state)[: poses.t.shape[0]] if tr.state.shape[0] == poses.t.shape[0] else None
+    assert state is not None
+    t = tr.truth
+    n = np.asarray(t["hole_axis"], float)
+    e1, e2 = (np.asarray(v) for v in tangent_basis(jnp.asarray(n)))
+    c = np.asarray(t["hole_center"], float)
+    truth = np.array([0.0, 0.0, n @ c, t["peg_radius"], t["peg_length"], c @ e1, c @ e2, t["hole_radius"]])
+    return poses, [state == k for k in (2, 3, 4)], n, truth
+
+
+def test_block_residuals_equal_masked_all_sample_residuals(segmented):
+    poses, masks, n0, truth = segmented
+    N = poses.t.shape[0]
+    theta = truth + np.array([1e-3, -2e-3, 1e-4, 2e-4, 1e-3, 3e-4, -2e-4, 1e-4])
+    scales = jnp.asarray([5e-5, 6e-5, 2e-4])
+    full = np.asarray(segment._joint_residuals(jnp.asarray(theta), (jnp.asarray(n0), jnp.asarray(poses.p), jnp.asarray(poses.rot), *(jnp.asarray(m) for m in masks), scales)))
+    blocks = segment.sample_blocks(poses.p, poses.rot, masks, N)
+    blk = np.asarray(segment._state_residuals(jnp.asarray(theta), jnp.asarray(n0), blocks, scales))
+    sizes = [b[0].shape[0] for b in blocks]
+    g2, g3, r4 = np.split(blk, [sizes[0], sizes[0] + sizes[1]])
+    u = [np.asarray(b[2]) for b in blocks]
+    np.testing.assert_array_equal(g2[u[0]], full[:N][masks[0]])
+    np.testing.assert_array_equal(g3[u[1]], full[N : 2 * N][masks[1]])
+    np.testing.assert_array_equal(r4.reshape(-1, 2)[u[2]], full[2 * N :].reshape(N, 2)[masks[2]])
+    assert np.all(blk[np.concatenate([~u[0], ~u[1], np.repeat(~u[2], 2)])] == 0)
+
+
+def test_block_fits_reach_scipys_minimum(segmented):
+    from scipy.optimize import least_squares
+
+    poses, masks, n0, truth = segmented
+    N = poses.t.shape[0]
+    scales = jnp.asarray([5e-5, 6e-5, 2e-4])
+    start = truth * np.array([1, 1, 1, 1.03, 0.97, 1, 1, 1.02]) + np.array([2e-3, -1e-3, 2e-4, 0, 0, 5e-4, -5e-4, 0])
+    blocks = segment.sample_blocks(poses.p, poses.rot, masks, N)
+    th_b, cost_b = (np.asarray(v) for v in segment._joint_fit_blocks(jnp.asarray(start[None]), jnp.asarray(n0), blocks, scales))
+    th_t, res_t, r_all = segment._joint_fit_trim(jnp.asarray(start), jnp.asarray(n0), blocks, scales, jnp.asarray(poses.p), jnp.asarray(poses.rot))
+    args = (jnp.asarray(n0), jnp.asarray(poses.p), jnp.asarray(poses.rot), *(jnp.asarray(m) for m in masks), scales)
+
+    def fun(x):
+        return np.asarray(segment._joint_residuals(jnp.asarray(x), args))
+
+    ref = least_squares(fun, start, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=20000)
+    for th, cost in ((th_b[0], cost_b[0]), (np.asarray(th_t), float(res_t.cost))):
+        assert cost <= ref.cost * (1 + 1e-7)
+        # the fit's own cost is the all-sample masked cost at its theta
+        np.testing.assert_allclose(0.5 * np.sum(fun(th) ** 2), cost, rtol=1e-9)
+    # r_all: unscaled residuals of every sample at the trimmed fit
+    ones = jnp.ones(N, bool)
+    ref_all = segment._joint_residuals(th_t, (jnp.asarray(n0), jnp.asarray(poses.p), jnp.asarray(poses.rot), ones, ones, ones, jnp.ones(3)))
+    np.testing.assert_allclose(np.asarray(r_all), np.asarray(ref_all), rtol=0, atol=1e-13)
