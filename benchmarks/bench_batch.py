@@ -51,7 +51,7 @@ import numpy as np  # noqa: E402
 from contactjax import AnalysisConfig, analyze  # noqa: E402
 from contactjax.batch import default_chunk, run_batch  # noqa: E402
 from contactjax.io import make_trial, save_trial  # noqa: E402
-from contactjax.lockstep import local_devices  # noqa: E402
+from contactjax.lockstep import kernel_timer, local_devices  # noqa: E402
 from contactjax.simulate import SimConfig, simulate_trial  # noqa: E402
 
 
@@ -143,6 +143,9 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=None, help="lock-step chunk (default: run_batch's, 1 on the CPU)")
     ap.add_argument("--grow-method", default="lm", choices=["lm", "newton"],
                     help="AnalysisConfig.grow_method of every analysis (batch and baseline)")
+    ap.add_argument("--kernels", type=int, default=0,
+                    help="also time each pipeline kernel over this many trials (analyze() loop, "
+                    "after a pass that compiles them; 0 = skip)")
     ap.add_argument("--long", action="store_true", help="also time one long trial (subprocess, peak RSS)")
     ap.add_argument("--long-samples", type=int, default=1_000_000)
     ap.add_argument("--long-rate", type=float, default=1000.0)
@@ -186,6 +189,18 @@ def main(argv=None) -> int:
                 analyze(tr, cfg)
             base_per_trial = (time.perf_counter() - t0) / nb
             report["baseline_s_per_trial"] = base_per_trial
+            if args.kernels:
+                kt = trials[: min(args.kernels, n_max)]
+                for tr in kt:  # compile every program these trials meet
+                    analyze(tr, cfg)
+                t0 = time.perf_counter()
+                with kernel_timer() as totals:
+                    for tr in kt:
+                        analyze(tr, cfg)
+                wall = (time.perf_counter() - t0) / len(kt)
+                report["kernels"] = {"trials": len(kt), "wall_s_per_trial": wall,
+                                     "ms_per_trial": {k: 1e3 * v[0] / len(kt) for k, v in totals.items()},
+                                     "calls_per_trial": {k: v[1] / len(kt) for k, v in totals.items()}}
             for n in sizes:
                 folder = tmp / f"n{n}"
                 write_trials(trials[:n], folder)
@@ -215,6 +230,15 @@ def main(argv=None) -> int:
             last = report["rows"][-1]
             print(f"target {target}: at the measured {last['s_per_trial']:.2f} s/trial, 1,000 trials take "
                   f"~{1000 * last['s_per_trial']:.0f} s (extrapolated, not measured)")
+    if "kernels" in report:
+        kr = report["kernels"]
+        print(f"\nper kernel, analyze() loop over {kr['trials']} trials after compiling "
+              f"(each call waited for): {kr['wall_s_per_trial']:.3f} s per trial")
+        print("| kernel | ms per trial | calls per trial |")
+        print("|---|---:|---:|")
+        for k, v in sorted(kr["ms_per_trial"].items(), key=lambda kv: -kv[1]):
+            print(f"| {k} | {v:.1f} | {kr['calls_per_trial'][k]:.1f} |")
+        print(f"| (kernels together) | {sum(kr['ms_per_trial'].values()):.1f} | |")
     if "long" in report:
         lg = report["long"]
         if "error" in lg:

@@ -28,6 +28,8 @@ Outside :meth:`Lockstep.run` a batchable kernel is a plain ``jax.jit`` function.
 from __future__ import annotations
 
 import threading
+import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import wraps
 from typing import Any, Callable, Sequence
@@ -223,6 +225,39 @@ class Lockstep:
         return [
             jax.tree_util.tree_unflatten(out_def, [jnp.asarray(h[i]) for h in host]) for i in range(n)
         ]
+
+
+class _KernelTimer:
+    """Stands in for a :class:`Lockstep` in one thread: runs each kernel alone, waits
+    for its result and adds the wall time to ``totals[name] = [seconds, calls]``."""
+
+    def __init__(self):
+        self.totals: dict[str, list] = {}
+
+    def submit(self, fn: Callable, jitted: Callable, args: tuple, kwargs: dict) -> Any:
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(jitted(*args, **kwargs))
+        tot = self.totals.setdefault(fn.__qualname__, [0.0, 0])
+        tot[0] += time.perf_counter() - t0
+        tot[1] += 1
+        return out
+
+
+@contextmanager
+def kernel_timer():
+    """Time every :func:`batchable` kernel called in this thread (for benchmarks).
+
+    Each call blocks until its result is ready, so the figures are the kernels' own
+    wall times (compile included on a first call). Not for use inside a :class:`Lockstep` run.
+    **Yields:** a dict ``kernel name -> [seconds, calls]``, filled as the kernels run.
+    """
+    prev = getattr(_local, "lockstep", None)
+    timer = _KernelTimer()
+    _local.lockstep = timer
+    try:
+        yield timer.totals
+    finally:
+        _local.lockstep = prev
 
 
 def local_devices(n: int | None = None) -> list:

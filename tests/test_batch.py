@@ -104,6 +104,20 @@ def test_lockstep_outside_a_batch_is_plain_jit():
     np.testing.assert_array_equal(np.asarray(x), np.asarray(x_ref))
 
 
+def test_kernel_timer_counts_calls_and_keeps_results():
+    from contactjax.lockstep import _local, kernel_timer
+
+    t, y = _problem(1, 25)
+    ref = _fit.jitted(jnp.array([1.0, 1.0]), t, y)
+    with kernel_timer() as totals:
+        out = _fit(jnp.array([1.0, 1.0]), t, y)
+        _fit(jnp.array([1.0, 1.0]), t, y, max_iter=5)
+    np.testing.assert_array_equal(np.asarray(out[0]), np.asarray(ref[0]))
+    (name, (seconds, calls)), = totals.items()
+    assert name.endswith("_fit") and calls == 2 and seconds > 0
+    assert getattr(_local, "lockstep", None) is None  # the thread is back to plain jit
+
+
 def test_local_devices_error_names_the_flag():
     with pytest.raises(ValueError, match="xla_force_host_platform_device_count"):
         local_devices(len(jax.local_devices()) + 1)

@@ -72,14 +72,15 @@ def test_grow_all_samples_equals_original(face_trial):
     np.testing.assert_allclose(np.asarray(g), np.asarray(ref_g), rtol=0, atol=1e-12)
 
 
-def test_grow_on_subset_recovers_true_face(face_trial):
+@pytest.mark.parametrize("method", ["lm", "newton"])
+def test_grow_on_subset_recovers_true_face(face_trial, method):
     tr, poses = face_trial
     theta, n0, (n, d, R, L) = _starts(tr)
     N = poses.t.shape[0]
     sigma = 5e-5  # the medium preset's position noise
     args = (theta, n0, jnp.asarray(poses.p), jnp.asarray(poses.rot), jnp.ones(N, bool), sigma)
     n_fit = 64
-    th, g = (np.asarray(v) for v in grow_face_hypotheses(*args, n_fit=n_fit))
+    th, g = (np.asarray(v) for v in grow_face_hypotheses(*args, n_fit=n_fit, method=method))
     _, g_all = (np.asarray(v) for v in grow_face_hypotheses(*args, n_fit=None))
     face = np.asarray(tr.state) == 2
     assert face.sum() > 2 * n_fit  # the subset really is a subset
@@ -111,24 +112,17 @@ def test_pool_subset_indices_match_growth_subset(n_true):
     np.testing.assert_array_equal(spread_indices(mask, 16), idx[used])
 
 
-def test_grow_newton_recovers_true_face(face_trial):
+def test_grow_newton_gaps_and_agreement_with_lm(face_trial):
     tr, poses = face_trial
-    theta, n0, (n, d, R, L) = _starts(tr)
+    theta, n0, _ = _starts(tr)
     N = poses.t.shape[0]
-    sigma = 5e-5
-    args = (theta, n0, jnp.asarray(poses.p), jnp.asarray(poses.rot), jnp.ones(N, bool), sigma)
+    p, rot = jnp.asarray(poses.p), jnp.asarray(poses.rot)
+    args = (theta, n0, p, rot, jnp.ones(N, bool), 5e-5)
     th, g = (np.asarray(v) for v in grow_face_hypotheses(*args, n_fit=64, method="newton"))
     th_lm, _ = (np.asarray(v) for v in grow_face_hypotheses(*args, n_fit=64))
-    face = np.asarray(tr.state) == 2
-    normals = np.asarray(_normals(jnp.asarray(th[:, :2]), n0))
     for h in range(2):
-        assert np.degrees(np.arccos(min(1.0, normals[h] @ n))) < 1.0
-        assert abs(th[h, 3] - R) < 0.25 * R and abs(th[h, 4] - L) < 0.03 * L
-        inl = np.abs(g[h]) < 3 * sigma
-        assert np.mean(inl[face]) > 0.95
-        assert np.sum(inl & ~face) < 0.05 * face.sum()
         # the returned gaps are the face gaps of the returned theta
-        g_ref = np.asarray(estimate.face_residuals(jnp.asarray(th[h]), (n0[h], jnp.asarray(poses.p), jnp.asarray(poses.rot), jnp.ones(N, bool))))
+        g_ref = np.asarray(estimate.face_residuals(jnp.asarray(th[h]), (n0[h], p, rot, jnp.ones(N, bool))))
         np.testing.assert_allclose(g[h], g_ref, rtol=0, atol=1e-12)
     # both refits land on the same plane and peg
     np.testing.assert_allclose(th[:, 3:], th_lm[:, 3:], rtol=2e-3)
