@@ -23,7 +23,7 @@ from jaxtyping import Array, Bool, Float
 
 from . import facefit
 from .estimate import face_residuals
-from .geometry import angles_from_normal, normal_from_angles
+from .geometry import angles_from_normal, normal_from_angles, safe_sqrt
 from .lm import levenberg_marquardt
 from .lockstep import batchable
 
@@ -76,12 +76,8 @@ def _grow_one(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, k_in:
 
 def _face_gaps_lanes(n, d, R, L, p, a):
     """Face gaps (N, H) of H planes/pegs (n (H, 3), d, R, L (H,)) at every sample."""
-    y = p @ n.T
     u = a @ n.T
-    q = 1.0 - u * u
-    pos = q > 1e-30
-    s = jnp.where(pos, jnp.sqrt(jnp.where(pos, q, 1.0)), 0.0)
-    return y + L * u - d - R * s, u
+    return p @ n.T + L * u - d - R * safe_sqrt(1.0 - u * u), u
 
 
 def _grow_newton(theta, n0, p, rot, valid, sigma, rounds: int, iters: int, k_in: float, n_fit: int):
@@ -97,15 +93,9 @@ def _grow_newton(theta, n0, p, rot, valid, sigma, rounds: int, iters: int, k_in:
         g, u = _face_gaps_lanes(n, d, R, L, p, a)
         inl = (jnp.abs(g) < k_in * sigma) & valid[:, None] & (-u > 0.5)
         idx, used = jax.vmap(lambda m: spread_subset(m, k), in_axes=1)(inl)  # (H, k)
-        w = used.T.astype(p.dtype)  # (k, H)
-        P = jnp.moveaxis(p[idx], -1, 0)  # (3, H, k)
-        A = jnp.moveaxis(a[idx], -1, 0)
-        P, A = P.transpose(0, 2, 1), A.transpose(0, 2, 1)  # (3, k, H)
-        cnt = jnp.maximum(jnp.sum(w, 0), 1.0)
-        pbar = jnp.sum(P * w, axis=1) / cnt
-        P = jnp.where(w > 0, P - pbar[:, None], 0.0)
-        A = jnp.where(w > 0, A, 0.0)
-        out = facefit._newton(facefit._Data(P, A, w), n.T, iters, facefit.RADIUS0)
+        # the spread inliers as facefit's lanes (one hypothesis a lane), centred and masked
+        D, pbar, _ = facefit._window_data(p[idx], rot[idx], used)
+        out = facefit._newton(D, n.T, iters, facefit.RADIUS0)
         n_new = out["n"].T
         d_new = out["d"] + jnp.sum(out["n"] * pbar, axis=0)
         ok = (

@@ -260,7 +260,7 @@ def pool_face(poses: Poses, sel: np.ndarray, n_init, R_init, L_init):
     Ls = np.concatenate([L_init * np.geomspace(0.4, 2.5, 12), np.geomspace(0.02, 0.6, 12)])
     starts = np.repeat(theta0[None], len(Ls), axis=0)
     starts[:, 4] = Ls
-    # on the selected samples only (a block padded to block_size): the masked rest adds nothing
+    # on the selected samples only (gathered by sample_blocks): the masked rest adds nothing
     (pb, rotb, mb), = sample_blocks(poses.p, poses.rot, [sel], poses.p.shape[0])
     ths, costs = (np.asarray(v) for v in _face_profile_L(jnp.asarray(starts), n0, pb, rotb, mb))
     ok = np.isfinite(costs) & (ths[:, 3] > 0) & (ths[:, 3] < 0.05)
