@@ -29,6 +29,7 @@ from . import metrics
 from .estimate import bucket_size
 from .io import Trial, TrialError, _atomic_write, load_trial, read_json, write_json_atomic
 from .lockstep import Lockstep
+from .mappings import release_compiled_programs
 from .results import Result
 from .segment import AnalysisConfig, AnalysisError, analyze
 
@@ -244,6 +245,9 @@ def run_batch(
     t_start = time.perf_counter()
     done_trials = 0
     for b in sorted(todo):
+        # a finished bucket's programs are not needed again: past half the process's
+        # cap on memory mappings, drop them before compiling the next bucket's
+        release_compiled_programs()
         items = todo[b]
         for c0 in range(0, len(items), chunk):
             part = items[c0 : c0 + chunk]

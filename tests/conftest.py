@@ -15,3 +15,17 @@ import jax  # noqa: E402
 import contactjax  # noqa: E402, F401  (enables float64)
 
 jax.config.update("jax_enable_x64", True)
+
+import pytest  # noqa: E402
+
+from contactjax.mappings import release_compiled_programs  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _bounded_compile_caches():
+    """The default suite compiles thousands of programs in one process; past Linux's cap
+    on memory mappings (vm.max_map_count) XLA's CPU compiler dies with SIGSEGV (CI, stop
+    10: test 573 of 577). Drop the compile caches after a test once half the cap is used;
+    later tests recompile what they need (contactjax.mappings)."""
+    yield
+    release_compiled_programs()

@@ -232,6 +232,31 @@ def test_resume_skips_valid_results_and_redoes_bad_ones(trial_dir, batch_run, tm
     assert rows["sim_000"]["status"] == "resumed" and rows["sim_000"]["peg_radius"]
 
 
+def test_compiled_programs_are_released_between_buckets(trial_dir, batch_run, tmp_path, monkeypatch):
+    """run_batch offers to drop compiled programs before each length bucket (a batch over
+    many buckets would otherwise pass Linux's cap on memory mappings, contactjax.mappings);
+    here the offer really clears the caches, and the results stay the same."""
+    import contactjax.batch as batch_mod
+    from contactjax import mappings
+
+    out, _ = batch_run
+    calls = []
+
+    def release():
+        calls.append(mappings.map_count())
+        return mappings.release_compiled_programs(limit=0)
+
+    monkeypatch.setattr(batch_mod, "release_compiled_programs", release)
+    res = tmp_path / "out"
+    run_batch([trial_dir / "sim_000.npz", trial_dir / "sim_002.npz"], res, progress=False)
+    rows = list(csv.DictReader((res / "summary.csv").open()))
+    assert [r["status"] for r in rows] == ["ok", "ok"]
+    assert len(calls) == len({r["bucket"] for r in rows})
+    for r in rows:
+        _same_result(json.loads((res / f"{r['name']}.json").read_text()),
+                     json.loads((out / f"{r['name']}.json").read_text()))
+
+
 def test_valid_result_checks_length_and_labels(tmp_path):
     p = tmp_path / "r.json"
     p.write_text(json.dumps({"states": [1, 2, 2], "properties": {}}))
