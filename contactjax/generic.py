@@ -410,20 +410,28 @@ class _Engine:
         return vals, res, sc, [inl[k] for k in ks], n_res, float(cond) if cond is not None else np.inf
 
 
-def _decode(obs, obs_mask, means, sds, log_init, log_trans, state_of, length):
+def _decode(obs, obs_mask, means, sds, log_init, log_trans, m_dur, length):
+    """Viterbi states (indices into the sub-HMM's states) of the chain with a minimum
+    duration of ``m_dur`` steps per state (:func:`task.expand_min_duration`), decoded in
+    its K-state form by the structured decoder (the dense chain's path)."""
     le = hmm.gaussian_log_emissions(jnp.asarray(obs), jnp.asarray(obs_mask), jnp.asarray(means), jnp.log(jnp.asarray(sds)))
-    le = le[:, jnp.asarray(state_of)]
-    path, _ = _viterbi(jnp.asarray(log_init), jnp.asarray(log_trans), le, jnp.asarray(obs_mask.any(axis=1)), length)
-    return np.asarray(state_of)[np.asarray(path)]
+    mask = jnp.asarray(obs_mask.any(axis=1))
+    if m_dur > 1:
+        path, _ = _viterbi_md(jnp.asarray(log_init), jnp.asarray(log_trans), le, min_duration=int(m_dur), mask=mask, length=length)
+    else:
+        path, _ = _viterbi(jnp.asarray(log_init), jnp.asarray(log_trans), le, mask, length)
+    return np.asarray(path)
 
 
 _viterbi = jax.jit(hmm.viterbi)
+_viterbi_md = jax.jit(hmm.viterbi_min_duration, static_argnames=("min_duration", "substates"))
 
 
-def _sub_hmm(A, pi, active, use_other, m_dur, dt, mean_duration):
+def _sub_hmm(A, pi, active, use_other, dt, mean_duration):
     """Log initial / transition matrices of the HMM over the ``active`` states (and an
-    "other" state collecting the inactive ones when ``use_other``), expanded for the
-    minimum duration. Rows are renormalised over what remains; structural zeros stay."""
+    "other" state collecting the inactive ones when ``use_other``), before the minimum
+    duration expansion (`_decode` decodes that chain). Rows are renormalised over what
+    remains; structural zeros stay."""
     K = A.shape[0]
     inactive = [j for j in range(K) if j not in active]
     As = A[np.ix_(active, active)].copy()
@@ -436,8 +444,7 @@ def _sub_hmm(A, pi, active, use_other, m_dur, dt, mean_duration):
         ps = np.concatenate([ps, [pi[inactive].sum()]])
     As = As / As.sum(axis=1, keepdims=True)
     ps = ps / ps.sum() if ps.sum() > 0 else np.full(ps.shape, 1.0 / ps.size)
-    pe, Ae, state_of = task.expand_min_duration(ps, As, m_dur)
-    return task.safe_log(pe), task.safe_log(Ae), state_of
+    return task.safe_log(ps), task.safe_log(As)
 
 
 def _hold(values: np.ndarray, centres: np.ndarray, n: int) -> np.ndarray:
@@ -537,7 +544,7 @@ def analyze_task(trial: Trial, spec: TaskSpec) -> Result:
             break
         use_other = len(active) < K and all(spec.states[k].model is not None for k in active)
         hstates = active + ([-1] if use_other else [])
-        li, lt, state_of = _sub_hmm(A_full, pi_full, active, use_other, m_dur, dt, spec.mean_duration)
+        li, lt = _sub_hmm(A_full, pi_full, active, use_other, dt, spec.mean_duration)
         diag["active_states"][f"pass{k_pass}"] = [spec.states[k].name for k in active]
         cols, cmask, means, sds, kinds = [], [], [], [], []
         for k in active:
@@ -570,7 +577,7 @@ def analyze_task(trial: Trial, spec: TaskSpec) -> Result:
             sds.append([t_[1] for t_ in tab])
         obs = np.stack(cols, axis=1)
         om = np.stack(cmask, axis=1)
-        sub = _decode(obs, om, np.array(means).T, np.array(sds).T, li, lt, state_of, N)
+        sub = _decode(obs, om, np.array(means).T, np.array(sds).T, li, lt, m_dur, N)
         new_path = np.asarray(hstates)[sub]
         passes[f"hmm{k_pass}"] = np.where(new_path >= 0, new_path + 1, 0)
         diag["features"][f"pass{k_pass}"] = {f"{kd}:{nm}": obs[:N, j] for j, (kd, nm) in enumerate(kinds)}

@@ -22,6 +22,7 @@ import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
 from contactjax import cli
+from contactjax import generic, hmm, hmm_model
 from contactjax.generic import analyze_task, masked_condition_number
 from contactjax.io import make_trial, save_trial
 from contactjax.metrics import frame_accuracy
@@ -237,3 +238,31 @@ def test_too_short_trials_and_windows_are_refused_at_the_boundary(tmp_path):
     slow = make_trial(tr.t[::12], tr.position[::12], tr.quaternion[::12], name="slow", source="slow.npz")
     with pytest.raises(AnalysisError, match=r"side_contact.toml: key 'analysis.window_s': .* holds 5 samples of slow.npz"):
         analyze_task(slow, spec)
+
+
+@pytest.mark.parametrize("active, use_other, m", [([0, 1, 2], True, 4), ([0, 2], False, 3), ([1, 2], True, 1)])
+def test_decode_equals_dense_expanded_chain(active, use_other, m):
+    """generic._decode (structured min-duration decoder on the sub-HMM) gives the path of
+    the dense expanded chain, with masked samples and exact ties."""
+    rng = np.random.default_rng(m)
+    K = 4
+    A = rng.random((K, K)) + np.eye(K) * 5
+    A[0, 3] = 0.0  # a structural zero
+    A /= A.sum(1, keepdims=True)
+    pi = rng.dirichlet(np.ones(K))
+    li, lt = generic._sub_hmm(A, pi, active, use_other, 0.02, np.array([1.0, 2.0]))
+    Kh = li.shape[0]
+    T, D = 64, 2
+    means = np.round(rng.normal(0, 2, (Kh, D)), 1)
+    # runs of exactly m samples of one state each: the minimum duration binds
+    seq = np.repeat(rng.integers(Kh, size=T // m + 1), m)[:T]
+    obs = np.round(means[seq] + rng.normal(0, 0.5, (T, D)), 1)
+    om = rng.random((T, D)) > 0.15
+    om[10:13] = False  # samples with no observation at all
+    sds = np.full((Kh, D), 0.7)
+    lpe, lAe, so = hmm_model.expand_log_min_duration(li, lt, m)  # the dense chain, same log values
+    le = hmm.gaussian_log_emissions(jnp.asarray(obs), jnp.asarray(om), jnp.asarray(means), jnp.log(jnp.asarray(sds)))
+    for length in (T, 50):
+        want, _ = hmm.viterbi(lpe, lAe, le[:, so], jnp.asarray(om.any(axis=1)), length)
+        got = generic._decode(obs, om, means, sds, li, lt, m, length)
+        assert np.array_equal(got, np.asarray(so)[np.asarray(want)])

@@ -310,6 +310,28 @@ def test_labels_at_analysis_rate():
         tune.labels_at_analysis_rate(state, 3, 5)
 
 
+@pytest.mark.parametrize("dt", [0.02, 0.03, 1.2])
+def test_decode_equals_dense_expanded_chain(mixed_data, dt):
+    """hmm_model.decode (structured min-duration decoder) gives the dense expanded chain's
+    Viterbi path, chain lengths 3, 2 and 1; features quantised so exact ties occur."""
+    model = perturbed(small_model(0.06), 5)
+    rng = np.random.default_rng(7)
+    n = 57
+    m = model.chain_length(dt)
+    # runs of exactly m samples off and on the face: the minimum duration binds
+    on = (np.arange(n) // m) % 2 == 1
+    face = np.where(on, 0.0, 3e-3) + np.round(rng.normal(0, 3e-4, n), 4)
+    wall = np.round(rng.normal(0, 3e-4, n), 4)
+    tilt = np.abs(np.round(rng.normal(0, 0.05, n), 2))
+    face[20:30] = face[20]  # a run of identical samples
+    li, lt, so = model.log_matrices(dt)
+    le = np.asarray(model.log_emissions(model.observations(face, wall, tilt, 1e-4)))[:, so]
+    for length in (None, 41):
+        want, _ = hmm.viterbi(li, lt, jnp.asarray(le), None, length)
+        got = hmm_model.decode(model, face, wall, tilt, 1e-4, dt, length)
+        assert np.array_equal(got, np.asarray(so)[np.asarray(want)])
+
+
 def test_features_from_results():
     from contactjax.io import make_trial
 
