@@ -1,4 +1,6 @@
 import os
+import shutil
+import tempfile
 
 # XLA's CPU runtime has been seen to wedge (a computation's result never arrives) while
 # materialising vmapped window-fit results when Eigen runs multi-threaded; a known
@@ -6,8 +8,19 @@ import os
 # starts (subprocesses and notebook kernels inherit it).
 if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
-# no on-disk compile cache in tests: JAX writes its entries in place, and the SIGKILL test
-# kills a process that may be writing one
+# One on-disk JAX compile cache for the whole run, shared by the pytest-xdist workers,
+# the CLI subprocesses and notebook kernels the tests start (all inherit the variables),
+# and by later tests after _bounded_compile_caches drops the in-memory caches: on a
+# 2-core machine most of the suite's time is XLA compiling the same pipeline programs
+# again in every process. The controller (or a plain pytest process) makes the folder
+# and removes it at the end. JAX writes entries in place, so a reader can meet one that
+# is still being written (or that the SIGKILL test cut short); JAX then warns and
+# compiles instead, so such an entry costs time, never a result.
+_OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
+if _OWN_CACHE:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="contactjax-test-cache-")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+# the CLI's own cache option stays off (JAX_COMPILATION_CACHE_DIR above takes precedence)
 os.environ.setdefault("CONTACTJAX_CACHE_DIR", "off")
 
 import jax  # noqa: E402
@@ -29,3 +42,9 @@ def _bounded_compile_caches():
     later tests recompile what they need (contactjax.mappings)."""
     yield
     release_compiled_programs()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    # xdist workers inherit the folder from the controller; only its maker removes it
+    if _OWN_CACHE and not hasattr(session.config, "workerinput"):
+        shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
