@@ -85,10 +85,14 @@ def write_trials(trials, folder: Path):
         save_trial(folder / f"{tr.name}.npz", tr)
 
 
-def time_batch(folder: Path, out: Path, devices, chunk: int, config=None) -> float:
-    t0 = time.perf_counter()
+def time_batch(folder: Path, out: Path, devices, chunk: int, config=None, cpu: list | None = None) -> float:
+    """Wall seconds of one `run_batch` over ``folder``; appends the process's CPU seconds
+    (all threads, `time.process_time`) over the same span to ``cpu`` when given."""
+    t0, c0 = time.perf_counter(), time.process_time()
     outcomes = run_batch([folder], out, config, devices=devices, chunk=chunk, progress=False, diagnostics=False)
     dt = time.perf_counter() - t0
+    if cpu is not None:
+        cpu.append(time.process_time() - c0)
     bad = [o for o in outcomes if o.status != "ok"]
     if bad:
         raise RuntimeError(f"{len(bad)} trials failed, first: {bad[0].error}")
@@ -204,9 +208,10 @@ def main(argv=None) -> int:
             for n in sizes:
                 folder = tmp / f"n{n}"
                 write_trials(trials[:n], folder)
-                dt = time_batch(folder, tmp / f"out{n}", devices, chunk, cfg)
+                cpu = []
+                dt = time_batch(folder, tmp / f"out{n}", devices, chunk, cfg, cpu)
                 row = {"trials": n, "seconds": dt, "trials_per_s": n / dt, "s_per_trial": dt / n,
-                       "speedup_vs_loop": base_per_trial / (dt / n)}
+                       "speedup_vs_loop": base_per_trial / (dt / n), "cores_used": cpu[0] / dt}
                 report["rows"].append(row)
                 print(f"  {n} trials: {dt:.1f} s", flush=True)
         if args.long:
@@ -217,11 +222,11 @@ def main(argv=None) -> int:
     if report["rows"]:
         print(f"plain analyze() loop baseline: {report['baseline_s_per_trial']:.2f} s/trial; "
               f"compile {report['compile_s']:.1f} s (apart)")
-        print("| trials | wall (s) | trials/s | s/trial | vs analyze() loop |")
-        print("|---:|---:|---:|---:|---:|")
+        print(f"| trials | wall (s) | trials/s | s/trial | vs analyze() loop | cores used (CPU s / wall s, of {os.cpu_count()}) |")
+        print("|---:|---:|---:|---:|---:|---:|")
         for r in report["rows"]:
             print(f"| {r['trials']} | {r['seconds']:.1f} | {r['trials_per_s']:.3f} | {r['s_per_trial']:.2f} | "
-                  f"{r['speedup_vs_loop']:.2f}x |")
+                  f"{r['speedup_vs_loop']:.2f}x | {r['cores_used']:.2f} |")
         r1000 = [r for r in report["rows"] if r["trials"] >= 1000]
         target = "1,000 trials in <= 60 s after compile"
         if r1000:
