@@ -416,14 +416,10 @@ def _decode(obs, obs_mask, means, sds, log_init, log_trans, m_dur, length):
     its K-state form by the structured decoder (the dense chain's path)."""
     le = hmm.gaussian_log_emissions(jnp.asarray(obs), jnp.asarray(obs_mask), jnp.asarray(means), jnp.log(jnp.asarray(sds)))
     mask = jnp.asarray(obs_mask.any(axis=1))
-    if m_dur > 1:
-        path, _ = _viterbi_md(jnp.asarray(log_init), jnp.asarray(log_trans), le, min_duration=int(m_dur), mask=mask, length=length)
-    else:
-        path, _ = _viterbi(jnp.asarray(log_init), jnp.asarray(log_trans), le, mask, length)
+    path, _ = _viterbi_md(jnp.asarray(log_init), jnp.asarray(log_trans), le, min_duration=int(m_dur), mask=mask, length=length)
     return np.asarray(path)
 
 
-_viterbi = jax.jit(hmm.viterbi)
 _viterbi_md = jax.jit(hmm.viterbi_min_duration, static_argnames=("min_duration", "substates"))
 
 

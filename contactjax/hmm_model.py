@@ -269,7 +269,6 @@ def default_hmm(
 
 # --------------------------------------------------------------------------- decoding
 
-_viterbi = jax.jit(hmm.viterbi)
 _viterbi_md = jax.jit(hmm.viterbi_min_duration, static_argnames=("min_duration", "substates"))
 
 
@@ -293,13 +292,10 @@ def decode(
     (m), analysis step ``dt`` (s), ``length`` real samples (the rest is padding).
     """
     le = _decode_log_emis(model, jnp.asarray(face_gap), jnp.asarray(wall_gap), jnp.asarray(tilt), sigma)
+    # the duration-expanded chain of log_matrices(dt), decoded in its K-state form by the
+    # structured decoder: the dense chain's path at O(K m) instead of O((K m)^2) per step
     m = model.chain_length(float(dt))
-    if m > 1:
-        # the duration-expanded chain of log_matrices(dt), decoded in its K-state form by
-        # the structured decoder: the dense chain's path at O(K m) instead of O((K m)^2) per step
-        path, _ = _viterbi_md(model.log_init(), model.log_trans(float(dt)), le, min_duration=m, mask=None, length=length)
-        return np.asarray(path)
-    path, _ = _viterbi(model.log_init(), model.log_trans(float(dt)), le, None, length)
+    path, _ = _viterbi_md(model.log_init(), model.log_trans(float(dt)), le, min_duration=m, mask=None, length=length)
     return np.asarray(path)
 
 

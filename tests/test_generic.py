@@ -21,8 +21,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from contactjax import cli
-from contactjax import generic, hmm, hmm_model
+from contactjax import cli, generic, hmm, hmm_model
 from contactjax.generic import analyze_task, masked_condition_number
 from contactjax.io import make_trial, save_trial
 from contactjax.metrics import frame_accuracy

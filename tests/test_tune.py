@@ -311,7 +311,7 @@ def test_labels_at_analysis_rate():
 
 
 @pytest.mark.parametrize("dt", [0.02, 0.03, 1.2])
-def test_decode_equals_dense_expanded_chain(mixed_data, dt):
+def test_decode_equals_dense_expanded_chain(dt):
     """hmm_model.decode (structured min-duration decoder) gives the dense expanded chain's
     Viterbi path, chain lengths 3, 2 and 1; features quantised so exact ties occur."""
     model = perturbed(small_model(0.06), 5)
