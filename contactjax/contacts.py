@@ -16,7 +16,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .geometry import safe_norm, safe_sqrt
+from .geometry import dot3, safe_norm, safe_sqrt
 
 Vec3 = Float[Array, "3"]
 Mat3 = Float[Array, "3 3"]
@@ -40,8 +40,8 @@ def rim_direction_up(rot: Mat3, n: Vec3) -> Vec3:
     direction is undefined and the tool x axis is returned instead.
     """
     a = rot[:, 2]
-    w = n - jnp.dot(n, a) * a
-    s = jnp.dot(w, w)
+    w = n - dot3(n, a) * a
+    s = dot3(w, w)
     ok = s > 1e-24
     w_safe = jnp.where(ok, w, rot[:, 0])
     return w_safe / jnp.sqrt(jnp.where(ok, s, 1.0))
@@ -54,8 +54,8 @@ def face_gap(p: Vec3, rot: Mat3, n: Vec3, d, R, L) -> Scalar:
     contact is the rim's lowest point, so no anticipated-path assumption.
     """
     a = rot[:, 2]
-    na = jnp.dot(n, a)
-    return jnp.dot(n, p + L * a) - d - R * safe_sqrt(1.0 - na * na)
+    na = dot3(n, a)
+    return dot3(n, p + L * a) - d - R * safe_sqrt(1.0 - na * na)
 
 
 def lowest_rim_point(p: Vec3, rot: Mat3, n: Vec3, R, L) -> Vec3:
@@ -74,13 +74,15 @@ def highest_rim_point(p: Vec3, rot: Mat3, n: Vec3, R, L) -> Vec3:
 
 def rim_point(p: Vec3, rot: Mat3, R, L, alpha) -> Vec3:
     """Rim point fixed on the peg at tool-frame angle ``alpha`` (rad): ``p + rot (R cos, R sin, L)``."""
-    return p + rot @ jnp.stack([R * jnp.cos(alpha), R * jnp.sin(alpha), L + 0.0 * alpha])
+    # rot @ (R cos, R sin, L) written out: a (3, 3) x (3,) product per sample is a batched
+    # dot under vmap (see geometry.dot3)
+    return p + R * jnp.cos(alpha) * rot[:, 0] + R * jnp.sin(alpha) * rot[:, 1] + (L + 0.0 * alpha) * rot[:, 2]
 
 
 def lateral(x: Vec3, n: Vec3, c: Vec3) -> Vec3:
     """Component of ``x - c`` perpendicular to the hole axis ``n`` (m)."""
     v = x - c
-    return v - jnp.dot(n, v) * n
+    return v - dot3(n, v) * n
 
 
 def radial(x: Vec3, n: Vec3, c: Vec3) -> Scalar:
@@ -109,10 +111,10 @@ def inserted_gap(p: Vec3, rot: Mat3, n: Vec3, c: Vec3, L, delta) -> Scalar:
 
 def depth_below_face(x: Vec3, n: Vec3, d) -> Scalar:
     """Depth (m) of ``x`` below the face plane (negative above it)."""
-    return d - jnp.dot(n, x)
+    return d - dot3(n, x)
 
 
 def tilt(rot: Mat3, n: Vec3) -> Scalar:
     """Angle (rad) between the peg axis and the hole direction ``-n``; 0 = aligned."""
     a = rot[:, 2]
-    return jnp.arctan2(safe_norm(jnp.cross(a, n)), -jnp.dot(a, n))
+    return jnp.arctan2(safe_norm(jnp.cross(a, n)), -dot3(a, n))

@@ -19,7 +19,7 @@ from jaxtyping import Array, Bool, Float, Int
 from . import contacts, facefit
 from .chunking import map_rows
 from .lockstep import batchable
-from .geometry import normal_from_angles, safe_sqrt, tangent_basis
+from .geometry import dot3, normal_from_angles, safe_sqrt, tangent_basis
 from .io import Trial
 from .lm import CONVERGED, MAX_ITERATIONS, NONFINITE, LMResult, condition_number, levenberg_marquardt
 
@@ -167,6 +167,36 @@ def face_residuals(theta, args):
     return jnp.where(mask, r, 0.0)
 
 
+def face_jacobian(theta: Float[Array, "5"], args) -> Float[Array, "M 5"]:
+    """Jacobian of :func:`face_residuals` in closed form (what ``jax.jacfwd`` gives, up to rounding).
+
+    With ``n = v / |v|``, ``v = n0 + beta1 e1 + beta2 e2``, ``u = n.a`` and
+    ``s = sqrt(1 - u^2)`` the residual is ``n.p + L u - d - R s``, so
+    ``d r / d beta_k = (p + (L + R u / s) a) . (e_k - n (n.e_k)) / |v|``,
+    ``d r / d (d, R, L) = (-1, -s, u)``; at ``s = 0`` (peg along the normal) the ``u / s``
+    term is zero, as :func:`contactjax.geometry.safe_sqrt`'s gradient. Masked rows are zero.
+    For :func:`contactjax.lm.levenberg_marquardt`'s ``jac``: forward-mode autodiff of the
+    face model costs five tangent passes over every sample per LM iteration.
+    """
+    n0, p, rot, mask = args
+    e1, e2 = tangent_basis(n0)
+    v = n0 + theta[0] * e1 + theta[1] * e2
+    nv = jnp.sqrt(dot3(v, v))
+    n = v / nv
+    t1 = (e1 - dot3(n, e1) * n) / nv
+    t2 = (e2 - dot3(n, e2) * n) / nv
+    a = rot[:, :, 2]
+    u = dot3(a, n)
+    x = 1.0 - u * u
+    pos = x > 1e-30  # safe_sqrt's threshold
+    s = jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+    c = theta[4] + theta[3] * jnp.where(pos, u / jnp.where(pos, s, 1.0), 0.0)
+    J = jnp.stack(
+        [dot3(p, t1) + c * dot3(a, t1), dot3(p, t2) + c * dot3(a, t2), -jnp.ones_like(u), -s, u], axis=1
+    )
+    return jnp.where(mask[:, None], J, 0.0)
+
+
 def _cone_normals(n0: Float[Array, "3"], angles_deg=(0.0, 10.0, 20.0), n_az: int = 6):
     e1, e2 = tangent_basis(n0)
     out = [n0]
@@ -184,9 +214,9 @@ def face_linear_init(n, p, rot, mask):
     Returns ``(theta0 = [0, 0, d, R, L], sum of squared residuals)``.
     """
     a = rot[:, :, 2] if rot.ndim == 4 else rot[:, :, 2]
-    na = a @ n
+    na = dot3(a, n)
     X = jnp.stack([na, -safe_sqrt(1.0 - na * na), -jnp.ones_like(na)], axis=-1)
-    y = -(p @ n)
+    y = -dot3(p, n)
     w = mask.astype(X.dtype)
     A = (X * w[:, None]).T @ X + 1e-18 * jnp.eye(3)
     rhs = (X * w[:, None]).T @ y
@@ -311,7 +341,7 @@ def fit_face_window_lm5(p, rot, mask, max_iter: int = 30):
     thetas, sse = jax.vmap(lambda n: face_linear_init(n, p, rot, mask))(cands)
     k = jnp.argmin(jnp.where(jnp.isfinite(sse), sse, jnp.inf))
     n0, theta0 = cands[k], thetas[k]
-    res = levenberg_marquardt(face_residuals, theta0, (n0, p, rot, mask), max_iter=max_iter)
+    res = levenberg_marquardt(face_residuals, theta0, (n0, p, rot, mask), max_iter=max_iter, jac=face_jacobian)
     m = jnp.sum(mask)
     return res, n0, _rms(res.cost, m, 5)
 
@@ -462,7 +492,7 @@ def inserted_residuals(theta, args):
     e1, e2 = tangent_basis(geom.n)
     b = p + geom.L * rot[:, :, 2]
     lat = jax.vmap(contacts.lateral, in_axes=(0, None, None))(b, geom.n, c)
-    r = jnp.stack([lat @ e1, lat @ e2], axis=-1)
+    r = jnp.stack([dot3(lat, e1), dot3(lat, e2)], axis=-1)
     return jnp.where(mask[:, None], r, 0.0).reshape(-1)
 
 

@@ -10,6 +10,18 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 
+def dot3(x: Float[Array, "... 3"], y: Float[Array, "... 3"]) -> Float[Array, "..."]:
+    """Dot product over a last axis of length 3, as three products and two sums.
+
+    The value of ``jnp.dot`` / ``jnp.sum(x * y, -1)`` on 3-vectors (up to rounding). Per-sample
+    contact functions run under nested ``vmap`` (samples, then windows or hypotheses), where
+    those become batched dot or reduce ops that XLA's CPU backend runs as loops of tiny calls;
+    written out, the products fuse with the elementwise code around them (with the closed-form
+    face Jacobian, the pipeline's kernels ran 1.8-3x faster: ``benchmarks/README.md``).
+    """
+    return x[..., 0] * y[..., 0] + x[..., 1] * y[..., 1] + x[..., 2] * y[..., 2]
+
+
 def quat_to_rotmat(q: Float[Array, "... 4"]) -> Float[Array, "... 3 3"]:
     """Rotation matrix of a scalar-first unit quaternion (normalised here)."""
     q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
@@ -71,4 +83,4 @@ def safe_sqrt(x: Float[Array, "..."], eps: float = 1e-30) -> Float[Array, "..."]
 
 def safe_norm(v: Float[Array, "... k"], eps: float = 1e-30) -> Float[Array, "..."]:
     """Euclidean norm over the last axis with a finite gradient at 0."""
-    return safe_sqrt(jnp.sum(v * v, axis=-1), eps)
+    return safe_sqrt(dot3(v, v) if v.shape[-1] == 3 else jnp.sum(v * v, axis=-1), eps)

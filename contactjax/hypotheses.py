@@ -22,8 +22,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from . import facefit
-from .estimate import face_residuals
-from .geometry import angles_from_normal, normal_from_angles, safe_sqrt
+from .estimate import face_jacobian, face_residuals
+from .geometry import angles_from_normal, dot3, normal_from_angles, safe_sqrt
 from .lm import levenberg_marquardt
 from .lockstep import batchable
 
@@ -59,14 +59,14 @@ def _grow_one(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, k_in:
     def body(_, th):
         g = face_residuals(th, (n0, p, rot, ones))
         n = normal_from_angles(th[:2], n0)
-        into = -(rot[:, :, 2] @ n) > 0.5  # the rim rests on a face the peg points into
+        into = -dot3(rot[:, :, 2], n) > 0.5  # the rim rests on a face the peg points into
         inl = (jnp.abs(g) < k_in * sigma) & valid & into
         if n_fit is None or n_fit >= p.shape[0]:
             args = (n0, p, rot, inl)
         else:
             idx, used = spread_subset(inl, n_fit)
             args = (n0, p[idx], rot[idx], used)
-        res = levenberg_marquardt(face_residuals, th, args, max_iter=max_iter)
+        res = levenberg_marquardt(face_residuals, th, args, max_iter=max_iter, jac=face_jacobian)
         return jnp.where(jnp.all(jnp.isfinite(res.x)), res.x, th)
 
     theta = jax.lax.fori_loop(0, rounds, body, theta)

@@ -3,7 +3,7 @@
 Write the single problem, batch it with ``jax.vmap``: under ``vmap`` the
 ``while_loop`` runs until the slowest lane stops and finished lanes keep their
 state, so every lane has its own damping and iteration count. Jacobians come
-from ``jax.jacfwd``; the condition number is that of the column-normalised
+from ``jax.jacfwd`` unless the caller gives one in closed form; the condition number is that of the column-normalised
 Jacobian from its SVD (invariant to the parameters' units).
 """
 
@@ -104,6 +104,7 @@ def levenberg_marquardt(
     gtol: float = 1e-14,
     lambda0: float = 1e-3,
     hessian: str = "gauss-newton",
+    jac: Callable[[Float[Array, " P"], Any], Float[Array, "M P"]] | None = None,
 ) -> LMResult:
     """Minimise ``0.5 * |fn(x, args)|^2`` from ``x0`` by Levenberg–Marquardt.
 
@@ -126,6 +127,10 @@ def levenberg_marquardt(
       (small P only: the second derivatives cost M P^2). An indefinite Hessian
       is handled by the damping: steps whose quadratic model predicts no
       decrease are rejected and the damping grows.
+    - `jac`: the Jacobian ``(x, args) -> (M, P)`` of ``fn`` in closed form; default
+      ``jax.jacfwd(fn)``. Worth it where the residuals are cheap and forward-mode
+      autodiff's P tangent passes are most of an iteration (the face model:
+      :func:`contactjax.estimate.face_jacobian`).
 
     **Returns:** an :class:`LMResult`; never raises for a bad problem (status says).
     """
@@ -134,7 +139,7 @@ def levenberg_marquardt(
     x0 = jnp.asarray(x0)
     if not jnp.issubdtype(x0.dtype, jnp.floating):
         x0 = x0.astype(float)
-    jac_fn = jax.jacfwd(fn)
+    jac_fn = jax.jacfwd(fn) if jac is None else jac
     hess_fn = jax.jacfwd(jac_fn)
 
     def model_hessian(x, r, j):

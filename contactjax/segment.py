@@ -25,6 +25,7 @@ from . import contacts, hmm, task
 from .estimate import (
     PegPlane,
     Poses,
+    face_jacobian,
     face_residuals,
     fit_face_windows,
     fit_hole_windows,
@@ -35,7 +36,7 @@ from .estimate import (
     prepare_poses,
     sliding_min,
 )
-from .geometry import normal_from_angles, safe_sqrt, tangent_basis
+from .geometry import dot3, normal_from_angles, safe_sqrt, tangent_basis
 from .hypotheses import GROW_METHODS, grow_face_hypotheses
 from .io import Trial, check_trial
 from .lm import levenberg_marquardt
@@ -206,7 +207,7 @@ def _robust_scale(r: np.ndarray) -> float:
 
 @batchable
 def _face_pool_step(theta0, n0, p, rot, mask):
-    res = levenberg_marquardt(face_residuals, theta0, (n0, p, rot, mask), max_iter=50)
+    res = levenberg_marquardt(face_residuals, theta0, (n0, p, rot, mask), max_iter=50, jac=face_jacobian)
     return res, face_residuals(res.x, (n0, p, rot, jnp.ones(mask.shape, bool)))
 
 
@@ -240,7 +241,10 @@ def _face_profile_L(starts, n0, p, rot, mask):
         def fun(x, args):
             return face_residuals(jnp.concatenate([x, th0[4:]]), args)
 
-        res = levenberg_marquardt(fun, th0[:4], (n0, p, rot, mask), max_iter=50)
+        def jac(x, args):
+            return face_jacobian(jnp.concatenate([x, th0[4:]]), args)[:, :4]
+
+        res = levenberg_marquardt(fun, th0[:4], (n0, p, rot, mask), max_iter=50, jac=jac)
         return jnp.concatenate([res.x, th0[4:]]), res.cost
 
     return jax.vmap(one)(starts)
@@ -313,7 +317,7 @@ def _state_residuals(theta, n0, blocks, scales):
     g3 = jax.vmap(contacts.wall_gap, in_axes=(0, 0, None, None, None, None, None))(p3, rot3, n, c, R, L, Rh)
     e1, e2 = tangent_basis(n)
     lb = jax.vmap(contacts.lateral, in_axes=(0, None, None))(p4 + L * rot4[:, :, 2], n, c)
-    r4 = jnp.stack([lb @ e1, lb @ e2], axis=-1)
+    r4 = jnp.stack([dot3(lb, e1), dot3(lb, e2)], axis=-1)
     return jnp.concatenate(
         [
             jnp.where(m2, g2, 0.0) / scales[0],

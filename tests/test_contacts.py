@@ -376,6 +376,17 @@ def test_safe_sqrt_and_safe_norm():
     assert np.all(np.isfinite(h))
     # batched
     assert G.safe_norm(jnp.ones((4, 5, 3))).shape == (4, 5)
+    # other lengths than 3 still sum over the last axis
+    assert float(G.safe_norm(jnp.asarray([3.0, 4.0]))) == pytest.approx(5.0, rel=1e-15)
+
+
+def test_dot3_vs_numpy_with_broadcasting():
+    rng = np.random.default_rng(11)
+    x, y = rng.standard_normal((4, 7, 3)), rng.standard_normal((7, 3))
+    got = np.asarray(G.dot3(jnp.asarray(x), jnp.asarray(y)))
+    assert got.shape == (4, 7)
+    np.testing.assert_allclose(got, np.einsum("ijk,jk->ij", x, y), rtol=0, atol=1e-14)
+    assert float(G.dot3(jnp.asarray([1.0, 2.0, 3.0]), jnp.asarray([4.0, -5.0, 6.0]))) == 12.0
 
 
 # ---------------------------------------------------------------------------

@@ -214,10 +214,12 @@ def test_synthetic_face_window_is_on_the_plane():
 
 
 face_solve = _solver(E.face_residuals)
+face_solve_closed_form = _solver(E.face_residuals, jac=E.face_jacobian)
 
 
+@pytest.mark.parametrize("jac", ["jacfwd", "closed form"])
 @pytest.mark.parametrize("seed", [4, 5, 6])
-def test_face_residuals_vs_scipy(seed):
+def test_face_residuals_vs_scipy(seed, jac):
     p, rot, n0 = _face_args(seed)
     mask = np.ones(p.shape[0], bool)
     args = (jnp.asarray(n0), jnp.asarray(p), jnp.asarray(rot), jnp.asarray(mask))
@@ -225,13 +227,52 @@ def test_face_residuals_vs_scipy(seed):
     x0 = np.array([0.0, 0.0, D_FACE + 1e-3, R_TRUE * 1.1, L_TRUE * 0.95]) + np.r_[
         rng.normal(0, 0.005, 2), 0, 0, 0
     ]
-    res = face_solve(x0, args)
+    res = (face_solve if jac == "jacfwd" else face_solve_closed_form)(x0, args)
     ref = _scipy(E.face_residuals, x0, args)
     assert int(res.status) == CONVERGED
     _compare_ill_conditioned(res, ref, E.face_residuals, args)
     # and near the truth (25 samples, 5e-5 m noise)
     n_hat = np.asarray(normal_from_angles(res.x[:2], jnp.asarray(n0)))
     assert np.rad2deg(np.arccos(min(1.0, n_hat @ N_FACE))) < 2.0
+
+
+def test_face_jacobian_vs_central_differences():
+    """estimate.face_jacobian (closed form) vs central differences of face_residuals
+    (h = 1e-7 in each parameter), with masked rows and a reference normal off the plane's."""
+    p, rot, n0 = _face_args(8)
+    mask = np.ones(p.shape[0], bool)
+    mask[::4] = False
+    args = (jnp.asarray(n0), jnp.asarray(p), jnp.asarray(rot), jnp.asarray(mask))
+    f = jax.jit(E.face_residuals)
+    for theta in ([0.0, 0.0, D_FACE, R_TRUE, L_TRUE], [0.08, -0.05, D_FACE + 2e-3, 1.3 * R_TRUE, 0.8 * L_TRUE]):
+        theta = np.asarray(theta)
+        J = np.asarray(jax.jit(E.face_jacobian)(jnp.asarray(theta), args))
+        fd = np.empty_like(J)
+        h = 1e-7
+        for k in range(5):
+            e = np.zeros(5)
+            e[k] = h
+            fd[:, k] = (np.asarray(f(jnp.asarray(theta + e), args)) - np.asarray(f(jnp.asarray(theta - e), args))) / (2 * h)
+        np.testing.assert_allclose(J, fd, rtol=0, atol=1e-7)
+        assert np.all(J[~mask] == 0.0) and np.all(np.abs(J[mask, 2] + 1.0) == 0.0)
+
+
+def test_face_jacobian_peg_along_the_normal():
+    """At s = sqrt(1 - (n.a)^2) = 0 (peg exactly along the normal; no derivative exists) the
+    closed form takes safe_sqrt's zero gradient, as jacfwd does: finite, equal to jacfwd's rows."""
+    n0 = np.array([0.0, 0.0, 1.0])
+    # the second sample tilted 10 deg, for contrast (its u / s term is not zero)
+    rot = np.stack([np.diag([1.0, -1.0, -1.0]), H.tilted_rotation(n0, np.deg2rad(10.0), 0.5)])
+    p = np.array([[0.01, 0.02, 0.3], [-0.02, 0.01, 0.31]])
+    args = (jnp.asarray(n0), jnp.asarray(p), jnp.asarray(rot), jnp.ones(2, bool))
+    theta = jnp.asarray([0.0, 0.0, 0.1, 0.005, 0.12])
+    J = np.asarray(E.face_jacobian(theta, args))
+    ref = np.asarray(jax.jacfwd(E.face_residuals)(theta, args))
+    assert np.all(np.isfinite(J))
+    np.testing.assert_allclose(J, ref, rtol=0, atol=1e-15)
+    # d r / d beta_k = (p + L a) . e_k there: a = -z, e_k in the plane, so p's x and y
+    np.testing.assert_allclose(np.abs(J[0, :2]), np.abs(p[0, :2]), rtol=0, atol=1e-15)
+    assert J[0, 3] == 0.0 and J[0, 4] == -1.0
 
 
 def _compare_ill_conditioned(res, ref, fn, args):
