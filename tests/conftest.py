@@ -8,6 +8,13 @@ import tempfile
 # starts (subprocesses and notebook kernels inherit it).
 if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+# Most of the suite's time on a 2-core machine is XLA compiling pipeline programs (~3 min
+# of CPU for each new trial length on a slow day). LLVM's -O1 instead of -O2 compiles them
+# ~20 % faster and runs them as fast (one simulated trial, 1,226 samples: 143 s against
+# 179 s, then 1.1 s against 1.0 s per analysis); same states, properties within 1e-10 m
+# and 3e-9 in the axis, far inside every test's tolerance.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ["XLA_FLAGS"] + " --xla_backend_optimization_level=1").strip()
 # One on-disk JAX compile cache for the whole run, shared by the pytest-xdist workers,
 # the CLI subprocesses and notebook kernels the tests start (all inherit the variables),
 # and by later tests after _bounded_compile_caches drops the in-memory caches: on a

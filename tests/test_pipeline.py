@@ -198,6 +198,9 @@ def test_accuracy_on_the_likely_sequence(seed):
     assert errs["hole_center_m"] <= 2e-3, msg
 
 
+# slow: each rate is its own compiled pipeline (~3 min of CPU on a slow CI machine);
+# benchmarks/bench_accuracy.py draws its trials' rates from 25..1000 Hz and reports each
+@pytest.mark.slow
 @pytest.mark.parametrize("rate", [25.0, 500.0])
 def test_accuracy_does_not_depend_on_the_sampling_rate(rate):
     trial, res = _likely(0, rate)
