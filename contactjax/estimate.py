@@ -496,6 +496,65 @@ def inserted_residuals(theta, args):
     return jnp.where(mask[:, None], r, 0.0).reshape(-1)
 
 
+def hole_plane_coords(
+    geom: PegPlane, p: Float[Array, "M 3"], rot: Float[Array, "M 3 3"]
+) -> tuple[Float[Array, "M 2"], Float[Array, "M 2"]]:
+    """Coordinates (m) in the face's tangent basis ``(e1, e2)`` of every sample's highest rim
+    point ``A`` (model 3) and bottom centre ``b`` (model 4), the points whose distance from the
+    hole axis the hole models measure.
+
+    With the plane, R and L fixed these points do not depend on the hole parameters, and
+    ``c = d n + cu e1 + cv e2`` puts the hole axis at ``(cu, cv)``: :func:`wall_residuals` is
+    ``|qa - (cu, cv)| - Rh`` (a circle fit) and :func:`inserted_residuals` is ``qb - (cu, cv)``.
+    **Returns:** ``(qa (M, 2), qb (M, 2))``.
+    """
+    e1, e2 = tangent_basis(geom.n)
+    A = jax.vmap(contacts.highest_rim_point, in_axes=(0, 0, None, None, None))(p, rot, geom.n, geom.R, geom.L)
+    b = p + geom.L * rot[:, :, 2]
+    return (jnp.stack([dot3(A, e1), dot3(A, e2)], axis=1), jnp.stack([dot3(b, e1), dot3(b, e2)], axis=1))
+
+
+def wall_circle_residuals(theta: Float[Array, "3"], args) -> Float[Array, " M"]:
+    """:func:`wall_residuals` on :func:`hole_plane_coords`: ``|qa - (cu, cv)| - Rh`` (m).
+
+    ``theta = [cu, cv, Rh]``, ``args = (qa (M, 2), mask (M,))``; masked samples give zero.
+    """
+    qa, mask = args
+    du, dv = qa[:, 0] - theta[0], qa[:, 1] - theta[1]
+    return jnp.where(mask, safe_sqrt(du * du + dv * dv) - theta[2], 0.0)
+
+
+def wall_circle_jacobian(theta: Float[Array, "3"], args) -> Float[Array, "M 3"]:
+    """Jacobian of :func:`wall_circle_residuals` in closed form: ``(-(qa - c) / |qa - c|, -1)``.
+
+    On the axis (``|qa - c| = 0``) the first two columns are zero, as
+    :func:`contactjax.geometry.safe_sqrt`'s gradient. Masked rows are zero.
+    """
+    qa, mask = args
+    du, dv = qa[:, 0] - theta[0], qa[:, 1] - theta[1]
+    rho2 = du * du + dv * dv
+    pos = rho2 > 1e-30  # safe_sqrt's threshold
+    inv = jnp.where(pos, 1.0 / jnp.sqrt(jnp.where(pos, rho2, 1.0)), 0.0)
+    J = jnp.stack([-du * inv, -dv * inv, -jnp.ones_like(du)], axis=1)
+    return jnp.where(mask[:, None], J, 0.0)
+
+
+def inserted_plane_residuals(theta: Float[Array, "2"], args) -> Float[Array, " M2"]:
+    """:func:`inserted_residuals` on :func:`hole_plane_coords`: ``qb - (cu, cv)`` (m), 2 per sample.
+
+    ``theta = [cu, cv]``, ``args = (qb (M, 2), mask (M,))``; masked samples give zeros.
+    """
+    qb, mask = args
+    return jnp.where(mask[:, None], qb - theta[None, :], 0.0).reshape(-1)
+
+
+def inserted_plane_jacobian(theta: Float[Array, "2"], args) -> Float[Array, "M2 2"]:
+    """Jacobian of :func:`inserted_plane_residuals`: ``-I`` per sample (zero where masked)."""
+    qb, mask = args
+    J = jnp.broadcast_to(-jnp.eye(2, dtype=qb.dtype), (qb.shape[0], 2, 2))
+    return jnp.where(mask[:, None, None], J, 0.0).reshape(-1, 2)
+
+
 def _lateral_mean(geom: PegPlane, p, rot, mask):
     e1, e2 = tangent_basis(geom.n)
     b = p + geom.L * rot[:, :, 2]
@@ -508,17 +567,27 @@ def _lateral_mean(geom: PegPlane, p, rot, mask):
 def fit_hole_windows(win: Windows, geom: PegPlane, rh_ratio: float = 0.97, max_iter: int = 20):
     """Models 3 and 4 with the plane, R and L fixed, on every window (pass 2).
 
+    Each window's rim points and bottom centres are put in the face's plane once
+    (:func:`hole_plane_coords`); the LM fits are then :func:`wall_circle_residuals` and
+    :func:`inserted_plane_residuals` (the values of :func:`wall_residuals` and
+    :func:`inserted_residuals`) with closed-form Jacobians.
+
     **Returns:** ``(wall WindowFit with theta=[cu, cv, Rh], inserted WindowFit with theta=[cu, cv])``.
     """
 
     def one(p, rot, mask):
         cu, cv = _lateral_mean(geom, p, rot, mask)
         m = jnp.sum(mask)
+        # the rim points and bottom centres do not move with the hole parameters: compute
+        # them once, not in every LM iteration (and the Jacobians in closed form)
+        qa, qb = hole_plane_coords(geom, p, rot)
         r3 = levenberg_marquardt(
-            wall_residuals, jnp.stack([cu, cv, geom.R / rh_ratio]), (geom, p, rot, mask), max_iter=max_iter
+            wall_circle_residuals, jnp.stack([cu, cv, geom.R / rh_ratio]), (qa, mask), max_iter=max_iter,
+            jac=wall_circle_jacobian,
         )
         r4 = levenberg_marquardt(
-            inserted_residuals, jnp.stack([cu, cv]), (geom, p, rot, mask), max_iter=max_iter
+            inserted_plane_residuals, jnp.stack([cu, cv]), (qb, mask), max_iter=max_iter,
+            jac=inserted_plane_jacobian,
         )
         return r3, _rms(r3.cost, m, 3), r4, _rms(r4.cost, 2 * m, 2)
 

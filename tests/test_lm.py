@@ -253,7 +253,7 @@ def test_face_jacobian_vs_central_differences():
             e = np.zeros(5)
             e[k] = h
             fd[:, k] = (np.asarray(f(jnp.asarray(theta + e), args)) - np.asarray(f(jnp.asarray(theta - e), args))) / (2 * h)
-        np.testing.assert_allclose(J, fd, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(J, fd, rtol=0, atol=1e-8)
         assert np.all(J[~mask] == 0.0) and np.all(np.abs(J[mask, 2] + 1.0) == 0.0)
 
 
@@ -362,6 +362,101 @@ def test_inserted_residuals_vs_scipy():
     e1, e2 = (np.asarray(x) for x in tangent_basis(jnp.asarray(N_FACE)))
     b = p + L_TRUE * rot[:, :, 2]
     np.testing.assert_allclose(res.x, [np.mean(b @ e1), np.mean(b @ e2)], rtol=1e-9, atol=1e-12)
+
+
+def _hole_data(seed):
+    """A tilted-entry window and an inserted window (noisy), two samples masked, and hole
+    parameters ``theta = [cu, cv, Rh]`` near the truth."""
+    rng = np.random.default_rng(seed)
+    cu, cv, Rh = 0.013, -0.007, 1.02 * R_TRUE
+    c = _hole_centre_np(cu, cv)
+    p3, rot3 = H.wall_window(rng, N_FACE, c, R_TRUE, L_TRUE, Rh, noise=2e-5)
+    p4, rot4 = H.inserted_window(rng, N_FACE, c, L_TRUE, offset=(3e-4, -2e-4), noise=2e-5)
+    mask = np.ones(p3.shape[0], bool)
+    mask[[2, 7]] = False
+    return (jnp.asarray(p3), jnp.asarray(rot3), jnp.asarray(p4), jnp.asarray(rot4), jnp.asarray(mask),
+            np.array([cu + 4e-4, cv - 3e-4, 1.01 * Rh]))
+
+
+@pytest.mark.parametrize("seed", [21, 22])
+def test_hole_plane_coords_give_the_3d_hole_models(seed):
+    # the circle / in-plane forms the window fits use are the 3-D models (closed-form
+    # penetration functions of contacts.py) evaluated once per sample
+    p3, rot3, p4, rot4, mask, theta = _hole_data(seed)
+    g = _geom()
+    qa, _ = E.hole_plane_coords(g, p3, rot3)
+    _, qb = E.hole_plane_coords(g, p4, rot4)
+    np.testing.assert_allclose(
+        E.wall_circle_residuals(jnp.asarray(theta), (qa, mask)),
+        E.wall_residuals(jnp.asarray(theta), (g, p3, rot3, mask)), rtol=0, atol=1e-15,
+    )
+    np.testing.assert_allclose(
+        E.inserted_plane_residuals(jnp.asarray(theta[:2]), (qb, mask[: p4.shape[0]])),
+        E.inserted_residuals(jnp.asarray(theta[:2]), (g, p4, rot4, mask[: p4.shape[0]])), rtol=0, atol=1e-15,
+    )
+
+
+@pytest.mark.parametrize("seed", [21, 22])
+def test_hole_jacobians_vs_central_differences(seed):
+    p3, rot3, p4, rot4, mask, theta = _hole_data(seed)
+    g = _geom()
+    qa, _ = E.hole_plane_coords(g, p3, rot3)
+    _, qb = E.hole_plane_coords(g, p4, rot4)
+    m4 = mask[: p4.shape[0]]
+    cases = [
+        (E.wall_circle_jacobian, E.wall_residuals, theta, (qa, mask), (g, p3, rot3, mask)),
+        (E.inserted_plane_jacobian, E.inserted_residuals, theta[:2], (qb, m4), (g, p4, rot4, m4)),
+    ]
+    for jac, fn3d, th, args, args3d in cases:
+        J = np.asarray(jac(jnp.asarray(th), args))
+        h = 1e-7
+        fd = np.stack(
+            [(np.asarray(fn3d(jnp.asarray(th + h * e), args3d)) - np.asarray(fn3d(jnp.asarray(th - h * e), args3d)))
+             / (2 * h) for e in np.eye(th.size)], axis=1,
+        )
+        np.testing.assert_allclose(J, fd, rtol=0, atol=1e-8)
+        assert np.all(J[~np.repeat(np.asarray(args[1]), J.shape[0] // args[1].shape[0])] == 0.0)
+
+
+def test_wall_circle_jacobian_on_the_axis():
+    # a rim point exactly on the hole axis: the radial distance has no gradient there;
+    # the closed form takes safe_sqrt's zero, as jacfwd of the 3-D model does
+    p3, rot3, _, _, mask, theta = _hole_data(21)
+    qa, _ = E.hole_plane_coords(_geom(), p3, rot3)
+    th = jnp.asarray(np.concatenate([np.asarray(qa[4]), [theta[2]]]))
+    J = np.asarray(E.wall_circle_jacobian(th, (qa, mask)))
+    ref = np.asarray(jax.jacfwd(E.wall_residuals)(th, (_geom(), p3, rot3, mask)))
+    assert np.all(np.isfinite(J)) and np.all(J[4] == [0.0, 0.0, -1.0])
+    ok = np.arange(qa.shape[0]) != 4
+    np.testing.assert_allclose(J[ok], ref[ok], rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [8, 9])
+def test_fit_hole_windows_vs_scipy(seed):
+    # the pipeline's window fits (circle form, closed-form Jacobians) against scipy's LM
+    # on the 3-D models from the same starts
+    rng = np.random.default_rng(seed)
+    cu, cv, Rh = 0.013, -0.007, 1.02 * R_TRUE
+    c = _hole_centre_np(cu, cv)
+    p3, rot3 = H.wall_window(rng, N_FACE, c, R_TRUE, L_TRUE, Rh, noise=2e-5)
+    p4, rot4 = H.inserted_window(rng, N_FACE, c, L_TRUE, offset=(0.0, 0.0), noise=2e-5, m=p3.shape[0])
+    win = E.Windows(p=jnp.asarray(np.stack([p3, p4])), rot=jnp.asarray(np.stack([rot3, rot4])),
+                    mask=jnp.ones((2, p3.shape[0]), bool))
+    f3, f4 = E.fit_hole_windows(win, _geom(), rh_ratio=0.97, max_iter=50)
+    for w, (p, rot) in enumerate([(p3, rot3), (p4, rot4)]):
+        args = (_geom(), jnp.asarray(p), jnp.asarray(rot), jnp.ones(p.shape[0], bool))
+        b = p + L_TRUE * rot[:, :, 2]
+        e1, e2 = (np.asarray(x) for x in tangent_basis(jnp.asarray(N_FACE)))
+        x0 = np.array([np.mean(b @ e1), np.mean(b @ e2)])
+        ref3 = _scipy(E.wall_residuals, np.append(x0, R_TRUE / 0.97), args)
+        ref4 = _scipy(E.inserted_residuals, x0, args)
+        if w == 0:  # the tilted-entry window: the wall model's minimum is well conditioned
+            assert int(f3.status[w]) == CONVERGED
+            np.testing.assert_allclose(f3.theta[w], ref3.x, rtol=1e-6)
+            np.testing.assert_allclose(float(f3.rms[w]), np.sqrt(2 * ref3.cost / (p.shape[0] - 3)), rtol=1e-6)
+        np.testing.assert_allclose(f4.theta[w], ref4.x, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(float(f4.rms[w]), np.sqrt(2 * ref4.cost / (2 * p.shape[0] - 2)), rtol=1e-6)
+        assert float(f4.cond[w]) == pytest.approx(1.0)
 
 
 # ---------------------------------------------------------------------------
