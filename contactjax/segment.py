@@ -327,6 +327,81 @@ def _state_residuals(theta, n0, blocks, scales):
     )
 
 
+def _state_jacobian(theta, n0, blocks, scales):
+    """Jacobian (M_2 + M_3 + 2 M_4, 8) of :func:`_state_residuals` in closed form (what
+    ``jax.jacfwd`` gives, up to rounding): forward mode pushed eight tangents through every
+    sample's rim geometry in each LM iteration of the joint fits.
+
+    With ``n(beta)``, its tangent basis ``(e1, e2)`` and ``c = d n + cu e1 + cv e2``: the face
+    gap as :func:`contactjax.estimate.face_jacobian`; the inserted residuals are
+    ``b.e_k - (cu, cv)_k`` (``b = p + L a``), so ``d/d beta = b . d e_k / d beta``; the wall gap
+    is ``|q| - Rh`` with ``q_k = A.e_k - (cu, cv)_k``, ``A = b + R w`` the highest rim point and
+    ``w = unit(n - (n.a) a)``, so ``d w / d n = (I - w w^T)(I - a a^T) / |n - (n.a) a|`` (zero
+    where the peg is along the normal, as the rim direction's fallback) and ``d|q| = q.dq/|q|``
+    (zero on the axis, as safe_norm). ``d n``, ``d e_k / d beta`` come from ``jax.jacfwd``
+    of the (sample-free) basis. Masked rows are zero.
+    """
+    (p2, rot2, m2), (p3, rot3, m3), (p4, rot4, m4) = blocks
+    beta, R, L, cu, cv = theta[:2], theta[3], theta[4], theta[5], theta[6]  # d: no gap but the face one moves with it
+
+    def basis(b):
+        n = normal_from_angles(b, n0)
+        e1, e2 = tangent_basis(n)
+        return n, e1, e2
+
+    n, e1, e2 = basis(beta)
+    dn, de1, de2 = jax.jacfwd(basis)(beta)  # (3, 2) each
+    zero2 = jnp.zeros((p2.shape[0],), theta.dtype)
+
+    # face: n.p + L u - d - R s, u = n.a
+    a2 = rot2[:, :, 2]
+    u = dot3(a2, n)
+    x = 1.0 - u * u
+    pos = x > 1e-30  # safe_sqrt's threshold
+    s = jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+    k = L + R * jnp.where(pos, u / jnp.where(pos, s, 1.0), 0.0)
+    v2 = p2 + k[:, None] * a2
+    J2 = jnp.stack([dot3(v2, dn[:, 0]), dot3(v2, dn[:, 1]), -jnp.ones_like(u), -s, u, zero2, zero2, zero2], axis=1)
+    J2 = jnp.where(m2[:, None], J2, 0.0) / scales[0]
+
+    # tilted entry: |q| - Rh, q_k = A.e_k - (cu, cv)_k
+    a3 = rot3[:, :, 2]
+    y = n - dot3(n, a3)[:, None] * a3
+    yy = dot3(y, y)
+    ok = yy > 1e-24  # contacts.rim_direction_up's threshold
+    ny = jnp.sqrt(jnp.where(ok, yy, 1.0))
+    w = jnp.where(ok[:, None], y, rot3[:, :, 0]) / ny[:, None]
+    A = p3 + L * a3 + R * w
+    q1, q2 = dot3(A, e1) - cu, dot3(A, e2) - cv
+    rho2 = q1 * q1 + q2 * q2
+    pr = rho2 > 1e-30
+    inv = jnp.where(pr, 1.0 / jnp.sqrt(jnp.where(pr, rho2, 1.0)), 0.0)
+    u1, u2 = q1 * inv, q2 * inv  # unit q (zero on the axis)
+
+    def along(v):  # d|q| along a change v (N, 3) of A
+        return u1 * dot3(v, e1) + u2 * dot3(v, e2)
+
+    cols_b = []
+    for j in range(2):
+        t = dn[:, j]
+        z = t - dot3(a3, t)[:, None] * a3
+        dw = jnp.where(ok[:, None], (z - dot3(w, z)[:, None] * w) / ny[:, None], 0.0)
+        cols_b.append(R * along(dw) + u1 * dot3(A, de1[:, j]) + u2 * dot3(A, de2[:, j]))
+    zero3 = jnp.zeros_like(q1)
+    J3 = jnp.stack([cols_b[0], cols_b[1], zero3, along(w), along(a3), -u1, -u2, -jnp.ones_like(q1)], axis=1)
+    J3 = jnp.where(m3[:, None], J3, 0.0) / scales[1]
+
+    # inserted: b.e_k - (cu, cv)_k
+    a4 = rot4[:, :, 2]
+    b = p4 + L * a4
+    zero4 = jnp.zeros((p4.shape[0],), theta.dtype)
+    one4 = jnp.ones_like(zero4)
+    r1 = jnp.stack([dot3(b, de1[:, 0]), dot3(b, de1[:, 1]), zero4, zero4, dot3(a4, e1), -one4, zero4, zero4], axis=1)
+    r2 = jnp.stack([dot3(b, de2[:, 0]), dot3(b, de2[:, 1]), zero4, zero4, dot3(a4, e2), zero4, -one4, zero4], axis=1)
+    J4 = jnp.where(m4[:, None, None], jnp.stack([r1, r2], axis=1), 0.0).reshape(-1, 8) / scales[2]
+    return jnp.concatenate([J2, J3, J4], axis=0)
+
+
 @batchable(static_argnames=("free",))
 def _joint_fit_blocks(thetas, n0, blocks, scales, free=tuple(range(8))):
     """LM of the parameters ``free`` on per-state sample blocks (:func:`_state_residuals`)
@@ -337,7 +412,10 @@ def _joint_fit_blocks(thetas, n0, blocks, scales, free=tuple(range(8))):
         def fun(x, args):
             return _state_residuals(theta0.at[idx].set(x), *args)
 
-        res = levenberg_marquardt(fun, theta0[idx], (n0, blocks, scales), max_iter=80)
+        def jac(x, args):
+            return _state_jacobian(theta0.at[idx].set(x), *args)[:, idx]
+
+        res = levenberg_marquardt(fun, theta0[idx], (n0, blocks, scales), max_iter=80, jac=jac)
         return theta0.at[idx].set(res.x), res.cost
 
     return jax.vmap(one)(thetas)
@@ -347,7 +425,10 @@ def _joint_fit_blocks(thetas, n0, blocks, scales, free=tuple(range(8))):
 def _joint_fit_trim(theta0, n0, blocks, scales, p, rot):
     """LM of all 8 parameters on per-state blocks (:func:`_state_residuals`); the
     unscaled residuals ``r_all`` of every sample of ``p, rot`` under the fit."""
-    res = levenberg_marquardt(lambda x, a: _state_residuals(x, *a), theta0, (n0, blocks, scales), max_iter=80)
+    res = levenberg_marquardt(
+        lambda x, a: _state_residuals(x, *a), theta0, (n0, blocks, scales), max_iter=80,
+        jac=lambda x, a: _state_jacobian(x, *a),
+    )
     ones = jnp.ones(p.shape[0], bool)
     r_all = _joint_residuals(res.x, (n0, p, rot, ones, ones, ones, jnp.ones(3)))
     return res.x, res, r_all

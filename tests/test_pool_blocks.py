@@ -4,6 +4,7 @@ residuals and scipy's least_squares on the same problem."""
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -86,3 +87,52 @@ def test_block_fits_reach_scipys_minimum(segmented):
     ones = jnp.ones(N, bool)
     ref_all = segment._joint_residuals(th_t, (jnp.asarray(n0), jnp.asarray(poses.p), jnp.asarray(poses.rot), ones, ones, ones, jnp.ones(3)))
     np.testing.assert_allclose(np.asarray(r_all), np.asarray(ref_all), rtol=0, atol=1e-13)
+
+
+def _blocks_with_degenerate_samples(segmented):
+    """Per-state blocks of the simulated trial plus, in the tilted-entry block, one sample with
+    the peg exactly along the face normal (no unique highest rim point) and one whose highest
+    rim point lies exactly on the hole axis of ``theta`` (no gradient of the radial distance)."""
+    poses, masks, n0, truth = segmented
+    N = poses.t.shape[0]
+    theta = truth + np.array([1e-3, -2e-3, 1e-4, 2e-4, 1e-3, 3e-4, -2e-4, 1e-4])
+    (p2, r2, m2), (p3, r3, m3), (p4, r4, m4) = (tuple(np.array(x) for x in b) for b in segment.sample_blocks(poses.p, poses.rot, masks, N))
+    n = np.asarray(segment.normal_from_angles(jnp.asarray(theta[:2]), jnp.asarray(n0)))
+    e1, e2 = (np.asarray(v) for v in tangent_basis(jnp.asarray(n)))
+    R, L, Rh = theta[3], theta[4], theta[7]
+    c = theta[2] * n + theta[5] * e1 + theta[6] * e2
+    r3[0] = np.stack([e1, -e2, -n], axis=1)  # tool z = -n exactly
+    p3[0] = c + 0.5 * Rh * e1 + 2e-3 * n - L * r3[0][:, 2]
+    a = r3[1][:, 2]
+    w = n - (n @ a) * a
+    w /= np.linalg.norm(w)
+    p3[1] = (c - 1e-3 * n) - L * a - R * w  # highest rim point on the axis, 1 mm deep
+    m3[:2] = True
+    blocks = tuple(tuple(jnp.asarray(x) for x in b) for b in ((p2, r2, m2), (p3, r3, m3), (p4, r4, m4)))
+    return blocks, jnp.asarray(n0), jnp.asarray(theta)
+
+
+def test_state_jacobian_vs_jacfwd_and_central_differences(segmented):
+    blocks, n0, theta = _blocks_with_degenerate_samples(segmented)
+    scales = jnp.asarray([5e-5, 6e-5, 2e-4])
+
+    def fun(x):
+        return segment._state_residuals(x, n0, blocks, scales)
+
+    J = np.asarray(segment._state_jacobian(theta, n0, blocks, scales))
+    ref = np.asarray(jax.jacfwd(fun)(theta))
+    assert J.shape == ref.shape and np.all(np.isfinite(J))
+    np.testing.assert_allclose(J, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+    # central differences, independent of autodiff (the degenerate rows are not smooth there)
+    M2 = blocks[0][0].shape[0]
+    h = np.array([1e-7, 1e-7, 1e-9, 1e-9, 1e-9, 1e-9, 1e-9, 1e-9])
+    fd = np.stack([(np.asarray(fun(theta + h[k] * e)) - np.asarray(fun(theta - h[k] * e))) / (2 * h[k])
+                   for k, e in enumerate(np.eye(8))], axis=1)
+    smooth = np.ones(J.shape[0], bool)
+    smooth[[M2, M2 + 1]] = False
+    np.testing.assert_allclose(J[smooth], fd[smooth], rtol=0, atol=2e-5 * np.abs(fd).max())
+    # the degenerate samples: zero where there is no gradient, -1/s3 for Rh
+    assert np.all(J[M2 + 1, :7] == 0.0) and J[M2 + 1, 7] == pytest.approx(-1.0 / 6e-5)
+    # unused slots of a block have zero rows
+    used = np.concatenate([np.asarray(blocks[0][2]), np.asarray(blocks[1][2]), np.repeat(np.asarray(blocks[2][2]), 2)])
+    assert np.all(J[~used] == 0.0)
