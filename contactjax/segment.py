@@ -342,7 +342,7 @@ def _state_jacobian(theta, n0, blocks, scales):
     of the (sample-free) basis. Masked rows are zero.
     """
     (p2, rot2, m2), (p3, rot3, m3), (p4, rot4, m4) = blocks
-    beta, R, L, cu, cv = theta[:2], theta[3], theta[4], theta[5], theta[6]  # d: no gap but the face one moves with it
+    beta, R, L, cu, cv = theta[:2], theta[3], theta[4], theta[5], theta[6]  # d moves the face gap only (-1)
 
     def basis(b):
         n = normal_from_angles(b, n0)
