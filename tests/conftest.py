@@ -51,6 +51,16 @@ def _bounded_compile_caches():
     release_compiled_programs()
 
 
+def pytest_collection_modifyitems(config, items):
+    """``--dist loadgroup`` (addopts): every test file is one group, sent whole to one worker as
+    ``--dist loadfile`` would, unless its tests name a group of their own
+    (``@pytest.mark.xdist_group``): tests that analyse the same trials share a worker, so
+    the second compiles nothing (test_cli and test_taskfile's task-file equality)."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
+
+
 def pytest_sessionfinish(session, exitstatus):
     # xdist workers inherit the folder from the controller; only its maker removes it
     if _OWN_CACHE and not hasattr(session.config, "workerinput"):

@@ -48,6 +48,10 @@ def _assert_contract(d: dict, n_samples: int):
         assert np.linalg.norm(props["hole_axis"]) == pytest.approx(1.0, abs=1e-6)
 
 
+# one worker for this file and test_taskfile's task-file equality (same trials): conftest.py
+pytestmark = pytest.mark.xdist_group("cli_trials")
+
+
 def _no_temp_files(folder: Path):
     left = [p.name for p in folder.iterdir() if p.name.startswith(".") or p.suffix == ".tmp"]
     assert not left, left

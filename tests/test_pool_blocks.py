@@ -75,8 +75,10 @@ def test_block_fits_reach_scipys_minimum(segmented):
     th_t, res_t, r_all = segment._joint_fit_trim(jnp.asarray(start), jnp.asarray(n0), blocks, scales, jnp.asarray(poses.p), jnp.asarray(poses.rot))
     args = (jnp.asarray(n0), jnp.asarray(poses.p), jnp.asarray(poses.rot), *(jnp.asarray(m) for m in masks), scales)
 
+    resid = jax.jit(segment._joint_residuals)  # scipy calls it thousands of times
+
     def fun(x):
-        return np.asarray(segment._joint_residuals(jnp.asarray(x), args))
+        return np.asarray(resid(jnp.asarray(x), args))
 
     ref = least_squares(fun, start, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=20000)
     for th, cost in ((th_b[0], cost_b[0]), (np.asarray(th_t), float(res_t.cost))):
@@ -116,6 +118,7 @@ def test_state_jacobian_vs_jacfwd_and_central_differences(segmented):
     blocks, n0, theta = _blocks_with_degenerate_samples(segmented)
     scales = jnp.asarray([5e-5, 6e-5, 2e-4])
 
+    @jax.jit
     def fun(x):
         return segment._state_residuals(x, n0, blocks, scales)
 

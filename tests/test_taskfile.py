@@ -261,6 +261,7 @@ def test_example_task_file_loads():
 # --------------------------------------------------------------------------- analyze --task
 
 
+@pytest.mark.xdist_group("cli_trials")  # on test_cli's worker, after it: its programs are reused
 def test_analyze_with_builtin_task_file_equals_default(tmp_path):
     from contactjax.io import save_trial
     from contactjax.simulate import simulate_many
