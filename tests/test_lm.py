@@ -365,8 +365,9 @@ def test_inserted_residuals_vs_scipy():
 
 
 def _hole_data(seed):
-    """A tilted-entry window and an inserted window (noisy), two samples masked, and hole
-    parameters ``theta = [cu, cv, Rh]`` near the truth."""
+    """A tilted-entry window and an inserted window (noisy), two samples masked, hole
+    parameters ``theta = [cu, cv, Rh]`` near the truth, and the windows' in-plane coordinates:
+    ``(p3, rot3, p4, rot4, mask, mask4, theta, qa, qb)``."""
     rng = np.random.default_rng(seed)
     cu, cv, Rh = 0.013, -0.007, 1.02 * R_TRUE
     c = _hole_centre_np(cu, cv)
@@ -374,35 +375,33 @@ def _hole_data(seed):
     p4, rot4 = H.inserted_window(rng, N_FACE, c, L_TRUE, offset=(3e-4, -2e-4), noise=2e-5)
     mask = np.ones(p3.shape[0], bool)
     mask[[2, 7]] = False
-    return (jnp.asarray(p3), jnp.asarray(rot3), jnp.asarray(p4), jnp.asarray(rot4), jnp.asarray(mask),
-            np.array([cu + 4e-4, cv - 3e-4, 1.01 * Rh]))
+    p3, rot3, p4, rot4, mask = (jnp.asarray(x) for x in (p3, rot3, p4, rot4, mask))
+    qa, _ = E.hole_plane_coords(_geom(), p3, rot3)
+    _, qb = E.hole_plane_coords(_geom(), p4, rot4)
+    theta = np.array([cu + 4e-4, cv - 3e-4, 1.01 * Rh])
+    return p3, rot3, p4, rot4, mask, mask[: p4.shape[0]], theta, qa, qb
 
 
 @pytest.mark.parametrize("seed", [21, 22])
 def test_hole_plane_coords_give_the_3d_hole_models(seed):
     # the circle / in-plane forms the window fits use are the 3-D models (closed-form
     # penetration functions of contacts.py) evaluated once per sample
-    p3, rot3, p4, rot4, mask, theta = _hole_data(seed)
+    p3, rot3, p4, rot4, mask, m4, theta, qa, qb = _hole_data(seed)
     g = _geom()
-    qa, _ = E.hole_plane_coords(g, p3, rot3)
-    _, qb = E.hole_plane_coords(g, p4, rot4)
     np.testing.assert_allclose(
         E.wall_circle_residuals(jnp.asarray(theta), (qa, mask)),
         E.wall_residuals(jnp.asarray(theta), (g, p3, rot3, mask)), rtol=0, atol=1e-15,
     )
     np.testing.assert_allclose(
-        E.inserted_plane_residuals(jnp.asarray(theta[:2]), (qb, mask[: p4.shape[0]])),
-        E.inserted_residuals(jnp.asarray(theta[:2]), (g, p4, rot4, mask[: p4.shape[0]])), rtol=0, atol=1e-15,
+        E.inserted_plane_residuals(jnp.asarray(theta[:2]), (qb, m4)),
+        E.inserted_residuals(jnp.asarray(theta[:2]), (g, p4, rot4, m4)), rtol=0, atol=1e-15,
     )
 
 
 @pytest.mark.parametrize("seed", [21, 22])
 def test_hole_jacobians_vs_central_differences(seed):
-    p3, rot3, p4, rot4, mask, theta = _hole_data(seed)
+    p3, rot3, p4, rot4, mask, m4, theta, qa, qb = _hole_data(seed)
     g = _geom()
-    qa, _ = E.hole_plane_coords(g, p3, rot3)
-    _, qb = E.hole_plane_coords(g, p4, rot4)
-    m4 = mask[: p4.shape[0]]
     cases = [
         (E.wall_circle_jacobian, E.wall_residuals, theta, (qa, mask), (g, p3, rot3, mask)),
         (E.inserted_plane_jacobian, E.inserted_residuals, theta[:2], (qb, m4), (g, p4, rot4, m4)),
@@ -421,8 +420,7 @@ def test_hole_jacobians_vs_central_differences(seed):
 def test_wall_circle_jacobian_on_the_axis():
     # a rim point exactly on the hole axis: the radial distance has no gradient there;
     # the closed form takes safe_sqrt's zero, as jacfwd of the 3-D model does
-    p3, rot3, _, _, mask, theta = _hole_data(21)
-    qa, _ = E.hole_plane_coords(_geom(), p3, rot3)
+    p3, rot3, _, _, mask, _, theta, qa, _ = _hole_data(21)
     th = jnp.asarray(np.concatenate([np.asarray(qa[4]), [theta[2]]]))
     J = np.asarray(E.wall_circle_jacobian(th, (qa, mask)))
     ref = np.asarray(jax.jacfwd(E.wall_residuals)(th, (_geom(), p3, rot3, mask)))
