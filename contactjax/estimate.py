@@ -213,7 +213,7 @@ def face_linear_init(n, p, rot, mask):
 
     Returns ``(theta0 = [0, 0, d, R, L], sum of squared residuals)``.
     """
-    a = rot[:, :, 2] if rot.ndim == 4 else rot[:, :, 2]
+    a = rot[:, :, 2]
     na = dot3(a, n)
     X = jnp.stack([na, -safe_sqrt(1.0 - na * na), -jnp.ones_like(na)], axis=-1)
     y = -dot3(p, n)

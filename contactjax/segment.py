@@ -35,6 +35,7 @@ from .estimate import (
     pad_poses,
     prepare_poses,
     sliding_min,
+    wall_circle_jacobian,
 )
 from .geometry import dot3, normal_from_angles, safe_sqrt, tangent_basis
 from .hypotheses import GROW_METHODS, grow_face_hypotheses
@@ -338,11 +339,12 @@ def _state_jacobian(theta, n0, blocks, scales):
     is ``|q| - Rh`` with ``q_k = A.e_k - (cu, cv)_k``, ``A = b + R w`` the highest rim point and
     ``w = unit(n - (n.a) a)``, so ``d w / d n = (I - w w^T)(I - a a^T) / |n - (n.a) a|`` (zero
     where the peg is along the normal, as the rim direction's fallback) and ``d|q| = q.dq/|q|``
-    (zero on the axis, as safe_norm). ``d n``, ``d e_k / d beta`` come from ``jax.jacfwd``
-    of the (sample-free) basis. Masked rows are zero.
+    (zero on the axis, as safe_norm; the circle fit's :func:`contactjax.estimate.wall_circle_jacobian`).
+    ``d n``, ``d e_k / d beta`` come from ``jax.jacfwd`` of the (sample-free) basis. Masked rows
+    are zero.
     """
     (p2, rot2, m2), (p3, rot3, m3), (p4, rot4, m4) = blocks
-    beta, R, L, cu, cv = theta[:2], theta[3], theta[4], theta[5], theta[6]  # d moves the face gap only (-1)
+    beta, R, L = theta[:2], theta[3], theta[4]
 
     def basis(b):
         n = normal_from_angles(b, n0)
@@ -351,18 +353,9 @@ def _state_jacobian(theta, n0, blocks, scales):
 
     n, e1, e2 = basis(beta)
     dn, de1, de2 = jax.jacfwd(basis)(beta)  # (3, 2) each
-    zero2 = jnp.zeros((p2.shape[0],), theta.dtype)
-
-    # face: n.p + L u - d - R s, u = n.a
-    a2 = rot2[:, :, 2]
-    u = dot3(a2, n)
-    x = 1.0 - u * u
-    pos = x > 1e-30  # safe_sqrt's threshold
-    s = jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
-    k = L + R * jnp.where(pos, u / jnp.where(pos, s, 1.0), 0.0)
-    v2 = p2 + k[:, None] * a2
-    J2 = jnp.stack([dot3(v2, dn[:, 0]), dot3(v2, dn[:, 1]), -jnp.ones_like(u), -s, u, zero2, zero2, zero2], axis=1)
-    J2 = jnp.where(m2[:, None], J2, 0.0) / scales[0]
+    # face: face_jacobian's five columns (its beta columns are d n / d beta along p + (L + R u/s) a)
+    J2 = face_jacobian(theta[:5], (n0, p2, rot2, m2))
+    J2 = jnp.concatenate([J2, jnp.zeros((J2.shape[0], 3), J2.dtype)], axis=1) / scales[0]
 
     # tilted entry: |q| - Rh, q_k = A.e_k - (cu, cv)_k
     a3 = rot3[:, :, 2]
@@ -372,11 +365,9 @@ def _state_jacobian(theta, n0, blocks, scales):
     ny = jnp.sqrt(jnp.where(ok, yy, 1.0))
     w = jnp.where(ok[:, None], y, rot3[:, :, 0]) / ny[:, None]
     A = p3 + L * a3 + R * w
-    q1, q2 = dot3(A, e1) - cu, dot3(A, e2) - cv
-    rho2 = q1 * q1 + q2 * q2
-    pr = rho2 > 1e-30
-    inv = jnp.where(pr, 1.0 / jnp.sqrt(jnp.where(pr, rho2, 1.0)), 0.0)
-    u1, u2 = q1 * inv, q2 * inv  # unit q (zero on the axis)
+    # d|q| / d (cu, cv, Rh) of the circle fit: -(unit q, zero on the axis), -1
+    Jc = wall_circle_jacobian(theta[5:], (jnp.stack([dot3(A, e1), dot3(A, e2)], axis=1), m3))
+    u1, u2 = -Jc[:, 0], -Jc[:, 1]
 
     def along(v):  # d|q| along a change v (N, 3) of A
         return u1 * dot3(v, e1) + u2 * dot3(v, e2)
@@ -387,8 +378,8 @@ def _state_jacobian(theta, n0, blocks, scales):
         z = t - dot3(a3, t)[:, None] * a3
         dw = jnp.where(ok[:, None], (z - dot3(w, z)[:, None] * w) / ny[:, None], 0.0)
         cols_b.append(R * along(dw) + u1 * dot3(A, de1[:, j]) + u2 * dot3(A, de2[:, j]))
-    zero3 = jnp.zeros_like(q1)
-    J3 = jnp.stack([cols_b[0], cols_b[1], zero3, along(w), along(a3), -u1, -u2, -jnp.ones_like(q1)], axis=1)
+    zero3 = jnp.zeros_like(u1)
+    J3 = jnp.concatenate([jnp.stack([cols_b[0], cols_b[1], zero3, along(w), along(a3)], axis=1), Jc], axis=1)
     J3 = jnp.where(m3[:, None], J3, 0.0) / scales[1]
 
     # inserted: b.e_k - (cu, cv)_k
