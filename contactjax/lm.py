@@ -14,7 +14,7 @@ from typing import Any, Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 #: Status codes of :class:`LMResult`.
 CONVERGED, MAX_ITERATIONS, NONFINITE, STALLED = 0, 1, 2, 3
@@ -105,6 +105,7 @@ def levenberg_marquardt(
     lambda0: float = 1e-3,
     hessian: str = "gauss-newton",
     jac: Callable[[Float[Array, " P"], Any], Float[Array, "M P"]] | None = None,
+    free: Bool[Array, " P"] | None = None,
 ) -> LMResult:
     """Minimise ``0.5 * |fn(x, args)|^2`` from ``x0`` by Levenberg–Marquardt.
 
@@ -131,6 +132,12 @@ def levenberg_marquardt(
       ``jax.jacfwd(fn)``. Worth it where the residuals are cheap and forward-mode
       autodiff's P tangent passes are most of an iteration (the face model:
       :func:`contactjax.estimate.face_jacobian`).
+    - `free`: (P,) bool, the parameters to fit (default all); the others stay at ``x0``.
+      Their Jacobian columns are zeroed, so the damped normal equations decouple and
+      their steps are exactly zero, and the relative-step test measures only the free
+      ones: the iterations of the fit of the free parameters alone, with the mask an
+      array rather than a static choice, so one compiled program serves every subset.
+      The result's ``jac`` has the zero columns (``cond`` is then ``inf``).
 
     **Returns:** an :class:`LMResult`; never raises for a bad problem (status says).
     """
@@ -140,7 +147,17 @@ def levenberg_marquardt(
     if not jnp.issubdtype(x0.dtype, jnp.floating):
         x0 = x0.astype(float)
     jac_fn = jax.jacfwd(fn) if jac is None else jac
+    if free is not None:
+        free = jnp.asarray(free, bool)
+        jac_all = jac_fn
+
+        def jac_fn(x, a):
+            return jnp.where(free, jac_all(x, a), 0.0)
+
     hess_fn = jax.jacfwd(jac_fn)
+
+    def xnorm(x):
+        return jnp.linalg.norm(x if free is None else jnp.where(free, x, 0.0))
 
     def model_hessian(x, r, j):
         a = j.T @ j
@@ -175,7 +192,7 @@ def levenberg_marquardt(
         a_new = model_hessian(x_new, r_new, j_new)
         g_new = j_new.T @ r_new
         lam_acc = lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-        small_step = jnp.linalg.norm(dx) <= xtol * (jnp.linalg.norm(x) + xtol)
+        small_step = jnp.linalg.norm(dx) <= xtol * (xnorm(x) + xtol)
         small_dec = actual <= ftol * cost
         small_grad = jnp.max(jnp.abs(g_new)) <= gtol
         converged = accept & (small_step | small_dec | small_grad)

@@ -393,21 +393,20 @@ def _state_jacobian(theta, n0, blocks, scales):
     return jnp.concatenate([J2, J3, J4], axis=0)
 
 
-@batchable(static_argnames=("free",))
-def _joint_fit_blocks(thetas, n0, blocks, scales, free=tuple(range(8))):
-    """LM of the parameters ``free`` on per-state sample blocks (:func:`_state_residuals`)
-    from several starts (first axis of ``thetas``). **Returns:** ``(theta (S, 8), cost (S,))``."""
-    idx = jnp.asarray(free)
+@batchable
+def _joint_fit_blocks(thetas, n0, blocks, scales, free):
+    """LM of the parameters where ``free`` (8,) is true, the others held at their start, on
+    per-state sample blocks (:func:`_state_residuals`) from several starts (first axis of
+    ``thetas``). ``free`` is an array, not a static choice, so the staged multi-start's
+    stages share one compiled program per block layout (``lm.levenberg_marquardt``'s
+    ``free``). **Returns:** ``(theta (S, 8), cost (S,))``."""
 
     def one(theta0):
-        def fun(x, args):
-            return _state_residuals(theta0.at[idx].set(x), *args)
-
-        def jac(x, args):
-            return _state_jacobian(theta0.at[idx].set(x), *args)[:, idx]
-
-        res = levenberg_marquardt(fun, theta0[idx], (n0, blocks, scales), max_iter=80, jac=jac)
-        return theta0.at[idx].set(res.x), res.cost
+        res = levenberg_marquardt(
+            lambda x, a: _state_residuals(x, *a), theta0, (n0, blocks, scales), max_iter=80,
+            jac=lambda x, a: _state_jacobian(x, *a), free=free,
+        )
+        return res.x, res.cost
 
     return jax.vmap(one)(thetas)
 
@@ -538,10 +537,11 @@ def pool_joint(
     ps, rots, ssels = p, rot, sels
     if POOL_START_SAMPLES is not None and N > 3 * POOL_START_SAMPLES:
         ps, rots, ssels = _state_subsets(poses, sels, POOL_START_SAMPLES)
-    none = np.zeros(ps.shape[0], bool)
+    none = np.zeros(ps.shape[0], bool)  # a state the stage leaves out: an empty block
+    off = np.zeros(ps.shape[0], bool)  # one it holds present but masked: the layout of stages 2-3
     stages = []
     if sels[1].sum() + sels[2].sum() >= 8:
-        stages.append(((5, 6), (none, none, ssels[2]) if sels[2].sum() >= 8 else (none, ssels[1], none)))
+        stages.append(((5, 6), (none, off, ssels[2]) if sels[2].sum() >= 8 else (none, ssels[1], off)))
     if sels[1].sum() >= 8:
         stages.append(((5, 6, 7), (none, ssels[1], ssels[2])))
         stages.append(((4, 5, 6, 7), (none, ssels[1], ssels[2])))
@@ -560,8 +560,12 @@ def pool_joint(
     empty = (full[0][0][:0], full[0][1][:0], full[0][2][:0])
 
     def fit_starts(starts, masks, free):
-        blocks = tuple(b if m is not none else empty for b, m in zip(full, masks))
-        th, cost = _joint_fit_blocks(jnp.asarray(starts), jnp.asarray(n0), blocks, jnp.asarray(scales), free=free)
+        # three block layouts (stages 1-3, 4, the full fit) for the five fits, whose free
+        # parameters are an array: each (layout, number of starts) is one compiled program
+        blocks = tuple(empty if m is none else (b[0], b[1], jnp.zeros_like(b[2])) if m is off else b
+                       for b, m in zip(full, masks))
+        th, cost = _joint_fit_blocks(jnp.asarray(starts), jnp.asarray(n0), blocks, jnp.asarray(scales),
+                                     jnp.asarray(np.isin(np.arange(8), free)))
         return np.asarray(th), np.asarray(cost)
 
     def best_start(factors):

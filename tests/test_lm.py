@@ -165,6 +165,40 @@ def test_powell_singular_vs_scipy():
     assert float(res.cond) > 1e3
 
 
+@pytest.mark.parametrize("free", [(True, False, True), (False, True, False), (True, True, True)])
+def test_free_mask_fits_only_the_free_parameters(free):
+    """``free`` holds the other parameters at the start: the fit equals LM on the free ones
+    alone (same iterations, x to rounding) and scipy's fit of that reduced problem. A fourth,
+    unused parameter held at 1e6 would stop the fit at its first step if the relative-step
+    test counted held parameters."""
+    rng = np.random.default_rng(4)
+    args = exp_data(rng)
+    x0 = np.array([1.0, 0.5, 0.2, 1e6])
+    mask = np.array(free + (False,))
+    idx = np.flatnonzero(mask)
+
+    def exp4(x, a):
+        return exp_residuals(x[:3], a)
+
+    def reduced(x, a):
+        return exp4(jnp.asarray(x0).at[idx].set(x), a)
+
+    res = jax.jit(lambda x, a: levenberg_marquardt(exp4, x, a, free=jnp.asarray(mask)))(x0, args)
+    sub = _solver(reduced)(x0[idx], args)
+    ref = _scipy(reduced, x0[idx], args)
+    x = np.asarray(res.x)
+    np.testing.assert_array_equal(x[~mask], x0[~mask])
+    assert int(res.status) == CONVERGED and int(res.iterations) == int(sub.iterations) > 3
+    np.testing.assert_allclose(x[idx], np.asarray(sub.x), rtol=1e-13)
+    np.testing.assert_allclose(x[idx], ref.x, rtol=1e-6)
+    assert float(res.cost) == pytest.approx(ref.cost, rel=1e-8)
+    assert np.all(np.asarray(res.jac)[:, ~mask] == 0.0)
+    if all(free):  # a mask of the used parameters is the plain fit of them
+        plain = exp_solve(x0[:3], args)
+        np.testing.assert_array_equal(x[:3], np.asarray(plain.x))
+        assert int(plain.iterations) == int(res.iterations)
+
+
 def test_exact_start_returns_immediately():
     rng = np.random.default_rng(2)
     args = exp_data(rng, noise=0.0)

@@ -71,7 +71,7 @@ def test_block_fits_reach_scipys_minimum(segmented):
     scales = jnp.asarray([5e-5, 6e-5, 2e-4])
     start = truth * np.array([1, 1, 1, 1.03, 0.97, 1, 1, 1.02]) + np.array([2e-3, -1e-3, 2e-4, 0, 0, 5e-4, -5e-4, 0])
     blocks = segment.sample_blocks(poses.p, poses.rot, masks, N)
-    th_b, cost_b = (np.asarray(v) for v in segment._joint_fit_blocks(jnp.asarray(start[None]), jnp.asarray(n0), blocks, scales))
+    th_b, cost_b = (np.asarray(v) for v in segment._joint_fit_blocks(jnp.asarray(start[None]), jnp.asarray(n0), blocks, scales, jnp.ones(8, bool)))
     th_t, res_t, r_all = segment._joint_fit_trim(jnp.asarray(start), jnp.asarray(n0), blocks, scales, jnp.asarray(poses.p), jnp.asarray(poses.rot))
     args = (jnp.asarray(n0), jnp.asarray(poses.p), jnp.asarray(poses.rot), *(jnp.asarray(m) for m in masks), scales)
 
@@ -139,3 +139,37 @@ def test_state_jacobian_vs_jacfwd_and_central_differences(segmented):
     # unused slots of a block have zero rows
     used = np.concatenate([np.asarray(blocks[0][2]), np.asarray(blocks[1][2]), np.repeat(np.asarray(blocks[2][2]), 2)])
     assert np.all(J[~used] == 0.0)
+
+
+@pytest.mark.parametrize("free", [(5, 6, 7), (0, 1, 2, 3), (5, 6)])
+def test_block_fit_of_a_subset_reaches_scipys_minimum_of_the_reduced_problem(segmented, free):
+    """The staged multi-start's stages: ``free`` fits those parameters, holds the others at
+    the start, and reaches scipy's minimum of the reduced problem; a state the stage holds
+    off (present, all masked) leaves the fit as an empty block would."""
+    from scipy.optimize import least_squares
+
+    poses, masks, n0, truth = segmented
+    N = poses.t.shape[0]
+    scales = jnp.asarray([5e-5, 6e-5, 2e-4])
+    start = truth * np.array([1, 1, 1, 1.03, 0.97, 1, 1, 1.02]) + np.array([2e-3, -1e-3, 2e-4, 0, 0, 5e-4, -5e-4, 0])
+    blocks = segment.sample_blocks(poses.p, poses.rot, masks, N)
+    empty = tuple(x[:0] for x in blocks[0])
+    use = [0] if free[0] == 0 else [1, 2] if 7 in free else [2]
+    layout = tuple(b if k in use else empty for k, b in enumerate(blocks))
+    mask = jnp.asarray(np.isin(np.arange(8), free))
+    fit = jax.jit(segment._joint_fit_blocks)
+    th, cost = (np.asarray(v) for v in fit(jnp.asarray(start[None]), jnp.asarray(n0), layout, scales, mask))
+    idx = np.array(free)
+    fixed = np.setdiff1d(np.arange(8), idx)
+    np.testing.assert_array_equal(th[0, fixed], start[fixed])
+    resid = jax.jit(lambda x: segment._state_residuals(jnp.asarray(start).at[idx].set(x), jnp.asarray(n0), layout, scales))
+    ref = least_squares(lambda x: np.asarray(resid(x)), start[idx], method="lm",
+                        xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=20000)
+    assert ref.cost < 0.5 * float(np.sum(np.asarray(resid(start[idx])) ** 2))  # the start is not the minimum
+    assert cost[0] <= ref.cost * (1 + 1e-7)
+    np.testing.assert_allclose(th[0, idx], ref.x, rtol=1e-5, atol=1e-9)
+    if free == (5, 6):  # the pipeline's first stage: the wall block present but held off
+        off = (empty, (blocks[1][0], blocks[1][1], jnp.zeros_like(blocks[1][2])), blocks[2])
+        th_off, cost_off = (np.asarray(v) for v in fit(jnp.asarray(start[None]), jnp.asarray(n0), off, scales, mask))
+        np.testing.assert_allclose(th_off, th, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(cost_off, cost, rtol=1e-12)
