@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -168,11 +169,19 @@ def _same_result(a: dict, b: dict, rtol=1e-7, atol=1e-9):
             np.testing.assert_allclose(x, y, rtol=rtol, atol=atol, err_msg=k)
 
 
+# On test_cli's worker (xdist group, conftest.py): these are test_cli's two trials (seed 3,
+# 50 Hz) and a third in the first one's length bucket (600 and 706 samples: 768; 1201:
+# 1280), so whichever of the files runs first compiles the two buckets' programs and the
+# other reuses them (each new bucket is ~3 min of CPU on a 2-core machine, the suite's
+# main cost).
+pytestmark = pytest.mark.xdist_group("cli_trials")
+
+
 @pytest.fixture(scope="module")
 def trial_dir(tmp_path_factory):
     d = tmp_path_factory.mktemp("batch") / "trials"
     d.mkdir()
-    for tr in simulate_many(3, seed=11, noise="medium", rate=25.0):
+    for tr in simulate_many(3, seed=3, noise="medium", rate=50.0):
         save_trial(d / f"{tr.name}.npz", tr)
     (d / "zz_broken.npz").write_bytes(b"PK\x03\x04 truncated")
     return d
@@ -235,23 +244,26 @@ def test_resume_skips_valid_results_and_redoes_bad_ones(trial_dir, batch_run, tm
 def test_compiled_programs_are_released_between_buckets(trial_dir, batch_run, tmp_path, monkeypatch):
     """run_batch offers to drop compiled programs before each length bucket (a batch over
     many buckets would otherwise pass Linux's cap on memory mappings, contactjax.mappings);
-    here the offer really clears the caches, and the results stay the same."""
+    here the second bucket's offer really clears the caches (the first's would make both
+    buckets compile again, ~3 min of CPU each), and the results stay the same."""
     import contactjax.batch as batch_mod
     from contactjax import mappings
 
     out, _ = batch_run
-    calls = []
+    calls, cleared = [], []
 
     def release():
         calls.append(mappings.map_count())
-        return mappings.release_compiled_programs(limit=0)
+        if len(calls) == 2:
+            cleared.append(mappings.release_compiled_programs(limit=0))
+        return bool(cleared)
 
     monkeypatch.setattr(batch_mod, "release_compiled_programs", release)
     res = tmp_path / "out"
-    run_batch([trial_dir / "sim_000.npz", trial_dir / "sim_002.npz"], res, progress=False)
+    run_batch([trial_dir / "sim_000.npz", trial_dir / "sim_001.npz"], res, progress=False)
     rows = list(csv.DictReader((res / "summary.csv").open()))
     assert [r["status"] for r in rows] == ["ok", "ok"]
-    assert len(calls) == len({r["bucket"] for r in rows})
+    assert len(calls) == len({r["bucket"] for r in rows}) == 2 and cleared == [True]
     for r in rows:
         _same_result(json.loads((res / f"{r['name']}.json").read_text()),
                      json.loads((out / f"{r['name']}.json").read_text()))
@@ -284,8 +296,14 @@ def test_sigkill_then_resume_equals_uninterrupted_run(trial_dir, batch_run, tmp_
     Same (default) ``--chunk`` as the uninterrupted run, so every trial runs in the same
     lock-step group as there (resume regroups each bucket's remaining trials from its start)."""
     ref, _ = batch_run
+    # two trials of one length bucket and the broken file: each of the two processes then
+    # traces one bucket's programs (their compiled code comes from the run's disk cache)
+    trials = tmp_path / "trials"
+    trials.mkdir()
+    for name in ("sim_000.npz", "sim_002.npz", "zz_broken.npz"):
+        shutil.copy(trial_dir / name, trials / name)
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "contactjax.cli", "batch", str(trial_dir), "--out", str(out)]
+    cmd = [sys.executable, "-m", "contactjax.cli", "batch", str(trials), "--out", str(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 900  # a bound on a hung child, not a speed limit
@@ -301,14 +319,14 @@ def test_sigkill_then_resume_equals_uninterrupted_run(trial_dir, batch_run, tmp_
             proc.kill()
     assert proc.returncode == -signal.SIGKILL
     done_before = sorted(p.stem for p in out.glob("sim_*.json"))
-    assert 1 <= len(done_before) < 3
+    assert done_before == ["sim_000"]
     rc = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=900)
     assert rc.returncode == 2, rc.stderr[-2000:]  # the broken file still fails, and says so
     assert "zz_broken.npz" in rc.stderr
     rows = {r["name"]: r for r in csv.DictReader((out / "summary.csv").open())}
     for name in done_before:
         assert rows[name]["status"] == "resumed"
-    for name in ("sim_000", "sim_001", "sim_002"):
+    for name in ("sim_000", "sim_002"):
         _same_result(json.loads((out / f"{name}.json").read_text()), json.loads((ref / f"{name}.json").read_text()))
 
 

@@ -48,7 +48,8 @@ def _assert_contract(d: dict, n_samples: int):
         assert np.linalg.norm(props["hole_axis"]) == pytest.approx(1.0, abs=1e-6)
 
 
-# one worker for this file and test_taskfile's task-file equality (same trials): conftest.py
+# one worker for this file and the tests that analyse trials of the same lengths (test_batch,
+# and one test each in test_kinematics, test_readers, test_taskfile): conftest.py
 pytestmark = pytest.mark.xdist_group("cli_trials")
 
 

@@ -377,6 +377,7 @@ def _ik(chain, p_target, r_target, q0, iters=30):
     return np.asarray(qs)
 
 
+@pytest.mark.xdist_group("cli_trials")  # test_cli's trial lengths: one worker compiles them once
 def test_joint_trial_analysis_equals_pose_trial(tmp_path):
     """A simulated trial given as PHANToM joint angles analyses like its poses."""
     from contactjax import AnalysisConfig, analyze

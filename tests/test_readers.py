@@ -256,6 +256,7 @@ def test_bag_truth_file_beside(trial, files, tmp_path):
     assert load_any(bag).truth == {"peg_radius": 0.01}
 
 
+@pytest.mark.xdist_group("cli_trials")  # test_cli's trial lengths: one worker compiles them once
 def test_analysis_identical_npz_and_ros2_bag(trial, files):
     from contactjax import AnalysisConfig, analyze
 
