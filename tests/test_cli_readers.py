@@ -2,7 +2,8 @@
 
 Bags are written by rosbags' own writers (helpers in test_readers.py). The one
 analysis here reuses the trial of test_cli / test_readers (sim_000, seed 3, 50 Hz),
-so in a full run its programs are already compiled.
+and the file runs on test_cli's worker (xdist group ``cli_trials``, conftest.py), so its
+programs are compiled once for all of them.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from test_readers import ns_grid_trial, write_bag1, write_bag2, write_csv
 from contactjax import cli
 from contactjax.io import load_trial, save_trial
 from contactjax.simulate import simulate_many
+
+pytestmark = pytest.mark.xdist_group("cli_trials")
 
 
 @pytest.fixture(scope="module")

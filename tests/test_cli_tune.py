@@ -1,8 +1,9 @@
 """Tests of ``contactjax tune`` and ``contactjax analyze --hmm`` (contactjax.cli).
 
 Uses the same two simulated trials as tests/test_cli.py (``--n 2 --seed 3 --rate
-50``), so in a full run the analysis programs are already compiled; the tuning
-itself runs for a few epochs only.
+50``) and runs on test_cli's worker (xdist group ``cli_trials``, conftest.py), so the
+analysis programs are compiled once for both files; the tuning itself runs for a few
+epochs only.
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ import pytest
 
 from contactjax import cli, hmm_model
 from contactjax.io import load_trial
+
+pytestmark = pytest.mark.xdist_group("cli_trials")
 
 
 @pytest.fixture(scope="module")
