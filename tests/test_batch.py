@@ -296,12 +296,13 @@ def test_sigkill_then_resume_equals_uninterrupted_run(trial_dir, batch_run, tmp_
     Same (default) ``--chunk`` as the uninterrupted run, so every trial runs in the same
     lock-step group as there (resume regroups each bucket's remaining trials from its start)."""
     ref, _ = batch_run
-    # two trials of one length bucket and the broken file: each of the two processes then
-    # traces one bucket's programs (their compiled code comes from the run's disk cache)
+    # three trials of one length bucket (sim_003 a copy of sim_002) and the broken file: each
+    # of the two processes then traces one bucket's programs (their compiled code comes from
+    # the run's disk cache), and the kill may land after the first or the second chunk
     trials = tmp_path / "trials"
     trials.mkdir()
-    for name in ("sim_000.npz", "sim_002.npz", "zz_broken.npz"):
-        shutil.copy(trial_dir / name, trials / name)
+    for src, name in (("sim_000", "sim_000"), ("sim_002", "sim_002"), ("sim_002", "sim_003"), ("zz_broken", "zz_broken")):
+        shutil.copy(trial_dir / f"{src}.npz", trials / f"{name}.npz")
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "contactjax.cli", "batch", str(trials), "--out", str(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -319,15 +320,15 @@ def test_sigkill_then_resume_equals_uninterrupted_run(trial_dir, batch_run, tmp_
             proc.kill()
     assert proc.returncode == -signal.SIGKILL
     done_before = sorted(p.stem for p in out.glob("sim_*.json"))
-    assert done_before == ["sim_000"]
+    assert done_before in (["sim_000"], ["sim_000", "sim_002"])
     rc = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=900)
     assert rc.returncode == 2, rc.stderr[-2000:]  # the broken file still fails, and says so
     assert "zz_broken.npz" in rc.stderr
     rows = {r["name"]: r for r in csv.DictReader((out / "summary.csv").open())}
     for name in done_before:
         assert rows[name]["status"] == "resumed"
-    for name in ("sim_000", "sim_002"):
-        _same_result(json.loads((out / f"{name}.json").read_text()), json.loads((ref / f"{name}.json").read_text()))
+    for name, src in (("sim_000", "sim_000"), ("sim_002", "sim_002"), ("sim_003", "sim_002")):
+        _same_result(json.loads((out / f"{name}.json").read_text()), json.loads((ref / f"{src}.json").read_text()))
 
 
 @pytest.mark.slow  # also run by: python benchmarks/bench_batch.py --chunk 16
