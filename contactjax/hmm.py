@@ -578,11 +578,10 @@ def _argmax_chain(scores):
 
 def _batch_emissions(log_init, log_trans, log_emis, mask, lengths, fn):
     """Batched twin of `_prepare`: (log_init, log_trans, emis (B, T, K), valid (B, T))."""
-    log_emis, mask, lengths, _ = _prepare_batch(log_emis, mask, lengths, fn)
+    log_init, log_trans, log_emis, mask, lengths = _batch_inputs(
+        log_init, log_trans, log_emis, mask, lengths, fn
+    )
     B, T, K = log_emis.shape
-    # validates log_init / log_trans against K (one row is enough)
-    log_init, log_trans, _, _, _, _, _ = _prepare(log_init, log_trans, log_emis[0], None, None, fn)
-    log_emis = log_emis.astype(log_init.dtype)
     if lengths is None:
         valid = jnp.ones((B, T), bool)
     else:
@@ -590,6 +589,102 @@ def _batch_emissions(log_init, log_trans, log_emis, mask, lengths, fn):
     observed = valid if mask is None else valid & mask.astype(bool)
     emis = jnp.where(observed[:, :, None], log_emis, jnp.zeros((), log_emis.dtype))
     return log_init, log_trans, emis, valid
+
+
+def _batch_inputs(log_init, log_trans, log_emis, mask, lengths, fn):
+    """Validated batch inputs, emissions cast to the model's dtype, nothing masked yet."""
+    log_emis, mask, lengths, _ = _prepare_batch(log_emis, mask, lengths, fn)
+    # validates log_init / log_trans against K (one row is enough)
+    log_init, log_trans, _, _, _, _, _ = _prepare(log_init, log_trans, log_emis[0], None, None, fn)
+    return log_init, log_trans, log_emis.astype(log_init.dtype), mask, lengths
+
+
+#: Largest K for `batched_viterbi`'s packed path (back-pointers of ceil(log2 K)
+#: bits, one word per trial and step, at most 24 bits so that the word is exact
+#: in a float32 carry).
+_PACKED_MAX_K = 8
+
+
+def _packed_viterbi(log_init, log_trans, log_emis, mask, lengths):
+    """`batched_viterbi` for K <= `_PACKED_MAX_K`: back-pointers packed into one word.
+
+    A `fori_loop` over time reads each step's (B, K) emissions straight from the
+    (B, T, K) input (no transposed or masked copy of it), keeps the K maxima with
+    their arguments (compare/select, ties to the lower index: `viterbi`'s
+    additions and order) and stores the K back-pointers of a trial as one
+    unsigned word per step. The backtrace shifts the taken state's pointer out
+    of that word. Working memory is (T, B) words and the (B, T) path, not a
+    (T, B, K) float array: at K = 4 a fresh 48 MB buffer per call cost more in
+    page faults than the whole recursion.
+
+    The step's packed word rides in the carry as a (K+1)-th float column
+    (exact: at most 24 bits) and is stored at the next step. Returned as a
+    second carry, XLA's CPU code computed the K^2 compare/selects twice, once
+    for the maxima and once for the word (1.5x slower at K = 4).
+    """
+    B, T, K = log_emis.shape
+    dtype = log_emis.dtype
+    bits = max(1, (K - 1).bit_length())
+    word = next(d for d in (jnp.uint8, jnp.uint16, jnp.uint32) if jnp.iinfo(d).bits >= K * bits)
+    identity = float(sum(j << (bits * j) for j in range(K)))  # a padded step stays put
+    zero = jnp.zeros((), dtype)
+    if lengths is not None:
+        lengths = jnp.clip(lengths, 1, T)
+    if mask is not None:
+        mask = mask.astype(bool)
+
+    def emission(t):
+        e_t = jax.lax.dynamic_index_in_dim(log_emis, t, 1, keepdims=False)
+        observed = None
+        if mask is not None:
+            observed = jax.lax.dynamic_index_in_dim(mask, t, 1, keepdims=False)
+        if lengths is not None:
+            real = t < lengths
+            observed = real if observed is None else observed & real
+        return e_t if observed is None else jnp.where(observed[:, None], e_t, zero)
+
+    def store(codes, carry, t):
+        return jax.lax.dynamic_update_index_in_dim(codes, carry[:, K].astype(word), t, 0)
+
+    def fwd(t, state):
+        carry, codes = state
+        codes = store(codes, carry, t - 1)  # the previous step's word
+        delta = carry[:, :K]
+        best_all, code = [], None
+        for j in range(K):
+            best = delta[:, 0] + log_trans[0, j]
+            arg = jnp.zeros((B,), dtype)
+            for i in range(1, K):
+                score = delta[:, i] + log_trans[i, j]
+                better = score > best
+                best = jnp.where(better, score, best)
+                arg = jnp.where(better, jnp.asarray(i << (bits * j), dtype), arg)
+            best_all.append(best)
+            code = arg if j == 0 else code + arg
+        new = jnp.stack(best_all, axis=1) + emission(t)
+        if lengths is not None:
+            real = t < lengths
+            new = jnp.where(real[:, None], new, delta)
+            code = jnp.where(real, code, jnp.asarray(identity, dtype))
+        return jnp.concatenate([new, code[:, None]], axis=1), codes
+
+    carry0 = jnp.concatenate([log_init[None, :] + emission(0), jnp.zeros((B, 1), dtype)], axis=1)
+    carry, codes = jax.lax.fori_loop(1, T, fwd, (carry0, jnp.zeros((T, B), word)))
+    codes = store(codes, carry, T - 1)
+    delta_last = carry[:, :K]
+    last = jnp.argmax(delta_last, axis=1).astype(jnp.int32)
+    width = (1 << bits) - 1
+
+    def back(k, state):
+        s, path = state
+        t = T - 1 - k
+        code = jax.lax.dynamic_index_in_dim(codes, t, 0, keepdims=False)
+        prev = ((code >> (bits * s).astype(word)) & width).astype(jnp.int32)
+        return prev, jax.lax.dynamic_update_index_in_dim(path, prev, t - 1, 1)
+
+    path = jnp.zeros((B, T), jnp.int32).at[:, T - 1].set(last)
+    _, path = jax.lax.fori_loop(0, T - 1, back, (last, path))
+    return path, jnp.max(delta_last, axis=1)
 
 
 def batched_viterbi(
@@ -602,11 +697,13 @@ def batched_viterbi(
     """`viterbi` for a batch of trials sharing `log_init`/`log_trans`.
 
     Same answer as `jax.vmap(viterbi)` (same additions in the same order, ties
-    to the lower index), computed faster for K <= 64: time-major over blocks of
-    `VITERBI_BLOCK` trials, a forward pass of maxima only that keeps each step's
-    deltas, and a backtrace that recomputes only the back-pointer of the state
-    taken (storing back-pointers for every state cost three times the recursion
-    in XLA's CPU code).
+    to the lower index), computed faster. For K <= 8 (`_packed_viterbi`): one
+    `fori_loop` over time on the whole batch, each trial's K back-pointers
+    packed into one unsigned word per step. For 8 < K <= 64: time-major over
+    blocks of `VITERBI_BLOCK` trials, a forward pass of maxima only that keeps
+    each step's deltas, and a backtrace that recomputes only the back-pointer of
+    the state taken (storing int32 back-pointers for every state cost three
+    times the recursion in XLA's CPU code). Above 64: `jax.vmap(viterbi)`.
 
     **Arguments:**
 
@@ -622,6 +719,9 @@ def batched_viterbi(
     A tuple `(paths, log_probs)` of shapes `(B, T)` (int32) and `(B,)`, each
     row as `viterbi` would return for that trial.
     """
+    inputs = _batch_inputs(log_init, log_trans, log_emis, mask, lengths, "batched_viterbi")
+    if inputs[0].shape[0] <= _PACKED_MAX_K:
+        return _packed_viterbi(*inputs)
     log_init, log_trans, emis, valid = _batch_emissions(
         log_init, log_trans, log_emis, mask, lengths, "batched_viterbi"
     )

@@ -153,6 +153,41 @@ def test_batched_viterbi_equals_one_by_one_across_block_boundaries(B, K):
     np.testing.assert_array_equal(np.asarray(lp), np.asarray(lp_ref))
 
 
+@pytest.mark.parametrize("K", [1, 2, 3, 5, 8, 9])
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_batched_viterbi_packed_pointers_equal_vmap(K, dtype):
+    """K <= 8 packs each step's K back-pointers into one word carried as a float: every
+    pointer value in every slot (K = 8: 24 bits, the float32 limit), exact ties, forbidden
+    moves, missing samples and clipped lengths give `viterbi`'s rows. K = 9 takes the
+    blocked path."""
+    rng = np.random.default_rng(100 + K)
+    B, T = 57, 31
+    q = np.array([-3.0, -2.0, -1.0, -0.5, 0.0])
+    for quantised in (False, True):
+        if quantised:  # exact ties everywhere: the lower index must win, as in viterbi
+            li, lt, le = rng.choice(q, K), rng.choice(q, (K, K)), rng.choice(q, (B, T, K))
+        else:
+            li = np.log(rng.dirichlet(np.ones(K)))
+            lt = np.log(rng.dirichlet(np.ones(K), K))
+            le = 2.0 * rng.standard_normal((B, T, K))
+        if K > 2:
+            lt[0, K - 1] = lt[K - 1, 1] = -np.inf
+        li, lt, le = (x.astype(dtype) for x in (li, lt, le))
+        mask = rng.random((B, T)) > 0.2
+        lengths = rng.integers(-2, T + 4, B)  # clipped to [1, T]
+        p, lp = _bvit(li, lt, le, mask, lengths)
+        p_ref, lp_ref = _dense(li, lt, le, mask, np.clip(lengths, 1, T))
+        assert p.dtype == np.int32 and lp.dtype == dtype
+        np.testing.assert_array_equal(np.asarray(p), np.asarray(p_ref))
+        np.testing.assert_array_equal(np.asarray(lp), np.asarray(lp_ref))
+        p, lp = _bvit(li, lt, le)
+        p_ref, lp_ref = _dense(li, lt, le, np.ones((B, T), bool), np.full(B, T))
+        np.testing.assert_array_equal(np.asarray(p), np.asarray(p_ref))
+        np.testing.assert_array_equal(np.asarray(lp), np.asarray(lp_ref))
+        # the reference paths enter every state, so pointers to each of them are decoded
+        assert len(np.unique(np.asarray(p_ref))) == K
+
+
 def test_batched_viterbi_many_states_falls_back_to_vmap():
     rng = np.random.default_rng(0)
     K, T, B = 130, 4, 2
