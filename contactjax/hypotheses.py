@@ -24,7 +24,7 @@ from jaxtyping import Array, Bool, Float
 from . import facefit
 from .estimate import face_jacobian, face_residuals
 from .geometry import angles_from_normal, dot3, normal_from_angles, safe_sqrt
-from .lm import levenberg_marquardt
+from .lm import _lm_parts, levenberg_marquardt
 from .lockstep import batchable
 
 #: most inliers a growth round refits to (``None``: all of them)
@@ -34,6 +34,10 @@ N_FIT = 256
 GROW_METHODS = ("newton", "lm")
 #: exact-Newton iterations of one ``"newton"`` growth round
 NEWTON_ITERS = 8
+#: ``"lm"`` growth: LM iterations every hypothesis runs together; the unfinished ones
+#: then finish in groups of ``LM_GROUP`` (a batched loop runs at its slowest lane's pace)
+LM_FIRST = 15
+LM_GROUP = 16
 
 
 def spread_subset(mask: Bool[Array, " N"], k: int):
@@ -72,6 +76,77 @@ def _grow_one(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, k_in:
     theta = jax.lax.fori_loop(0, rounds, body, theta)
     g = face_residuals(theta, (n0, p, rot, ones))
     return theta, g
+
+
+def _lm_lanes(x0, lane_args, shared, max_iter: int, first: int, group: int):
+    """The face-model LM of every lane (``x0`` (H, 5)), as ``vmap(levenberg_marquardt)``.
+
+    A batched ``while_loop`` runs at its slowest lane's pace, and in a growth round a
+    few hypotheses (free motion that happens to lie near a plane) run the whole
+    budget where most converge in 10-20 iterations. So all lanes run ``first``
+    iterations together; the unfinished ones are then gathered ``group`` at a time
+    and run to ``max_iter``. Each lane applies the same LM iterations as alone, so
+    the solutions are those of one loop over all lanes.
+    ``lane_args`` holds each lane's (H, ...) arrays ``(n0, p, rot, mask)``, or ``(n0,
+    mask)`` with ``shared = (p, rot)`` when every lane fits the same samples.
+    **Returns:** (H, 5) solutions.
+    """
+
+    def parts(la, sh):
+        args = la[:1] + sh + la[1:] if sh else la
+        return _lm_parts(face_residuals, args, 1e-10, 1e-12, 1e-14, 1e-3, "gauss-newton", face_jacobian, None)
+
+    def run(state, la, sh, until):
+        body = parts(la, sh)[1]
+        return jax.lax.while_loop(lambda st: (st["it"] < until) & (~st["done"]), body, state)
+
+    state = jax.vmap(lambda x, la: parts(la, shared)[0](x))(x0, lane_args)
+    state = jax.vmap(lambda st, la: run(st, la, shared, min(first, max_iter)))(state, lane_args)
+    H = x0.shape[0]
+    pending = (~state["done"]) & (state["it"] < max_iter)
+    n_pending = jnp.sum(pending)
+    n_groups = -(-H // group)
+    order = jnp.argsort(~pending, stable=True)  # the unfinished lanes first
+    order = jnp.concatenate([order, jnp.full(n_groups * group - H, order[-1])])
+
+    def one_group(c):
+        gi, state = c
+        lanes = jax.lax.dynamic_slice_in_dim(order, gi * group, group)
+        take = lambda v: v[lanes]  # noqa: E731
+        sub = jax.vmap(lambda st, la: run(st, la, shared, max_iter))(
+            jax.tree_util.tree_map(take, state), jax.tree_util.tree_map(take, lane_args)
+        )
+        return gi + 1, jax.tree_util.tree_map(lambda v, w: v.at[lanes].set(w), state, sub)
+
+    _, state = jax.lax.while_loop(lambda c: c[0] * group < n_pending, one_group, (0, state))
+    return state["x"]
+
+
+def _grow_lm_lanes(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, k_in: float, n_fit: int,
+                   first: int | None = None, group: int | None = None):
+    """`_grow_one` for every hypothesis at once, its LM refits by `_lm_lanes`."""
+    first = LM_FIRST if first is None else first
+    group = LM_GROUP if group is None else group
+    ones = jnp.ones(p.shape[0], bool)
+    a = rot[:, :, 2]
+
+    def gaps(th, n):
+        return face_residuals(th, (n, p, rot, ones))
+
+    def body(_, th):
+        g = jax.vmap(gaps)(th, n0)  # (H, N)
+        n = jax.vmap(normal_from_angles)(th[:, :2], n0)
+        into = -jax.vmap(lambda m: dot3(a, m))(n) > 0.5
+        inl = (jnp.abs(g) < k_in * sigma) & valid[None, :] & into
+        if n_fit >= p.shape[0]:
+            x = _lm_lanes(th, (n0, inl), (p, rot), max_iter, first, group)
+        else:
+            idx, used = jax.vmap(lambda m: spread_subset(m, n_fit))(inl)
+            x = _lm_lanes(th, (n0, p[idx], rot[idx], used), (), max_iter, first, group)
+        return jnp.where(jnp.all(jnp.isfinite(x), axis=1, keepdims=True), x, th)
+
+    theta = jax.lax.fori_loop(0, rounds, body, theta)
+    return theta, jax.vmap(gaps)(theta, n0)
 
 
 def _face_gaps_lanes(n, d, R, L, p, a):
@@ -134,6 +209,10 @@ def grow_face_hypotheses(
     points into, as an inlier and refits the plane, R and L by LM (``max_iter``)
     to at most ``n_fit`` of them (``None``: all).
 
+    ``method="lm"`` refits every hypothesis for ``LM_FIRST`` iterations together and
+    finishes the unfinished ones ``LM_GROUP`` at a time (`_lm_lanes`): the solutions
+    of one batched LM loop, which would run at its slowest hypothesis' pace.
+
     ``method="newton"`` refits by exact-Newton steps on the normal's two angles with
     (d, R, L) solved exactly (:mod:`contactjax.facefit`, ``NEWTON_ITERS`` per round, all
     hypotheses in SIMD lanes); ``max_iter`` then does not apply and ``n_fit=None`` is
@@ -147,6 +226,8 @@ def grow_face_hypotheses(
         if n_fit is None:
             raise ValueError("method='newton' refits to a spread subset: n_fit must be an int")
         return _grow_newton(theta, n0, p, rot, valid, sigma, rounds, NEWTON_ITERS, k_in, n_fit)
-    return jax.vmap(
-        lambda th, n: _grow_one(th, n, p, rot, valid, sigma, rounds, max_iter, k_in, n_fit)
-    )(theta, n0)
+    if n_fit is None:
+        return jax.vmap(
+            lambda th, n: _grow_one(th, n, p, rot, valid, sigma, rounds, max_iter, k_in, n_fit)
+        )(theta, n0)
+    return _grow_lm_lanes(theta, n0, p, rot, valid, sigma, rounds, max_iter, k_in, n_fit)

@@ -141,11 +141,19 @@ def levenberg_marquardt(
 
     **Returns:** an :class:`LMResult`; never raises for a bad problem (status says).
     """
+    init, body, finish = _lm_parts(fn, args, xtol, ftol, gtol, lambda0, hessian, jac, free)
+    out = jax.lax.while_loop(lambda s: (s["it"] < max_iter) & (~s["done"]), body, init(x0))
+    return finish(out)
+
+
+def _lm_parts(fn, args, xtol, ftol, gtol, lambda0, hessian, jac, free):
+    """``(init(x0) -> state, body(state) -> state, finish(state) -> LMResult)`` of one problem.
+
+    `levenberg_marquardt` is ``finish(while_loop(it < max_iter and not done, body,
+    init(x0)))``; `lm_lanes_resumable` runs the same loop in two parts.
+    """
     if hessian not in ("gauss-newton", "exact"):
         raise ValueError(f"hessian must be 'gauss-newton' or 'exact', got {hessian!r}")
-    x0 = jnp.asarray(x0)
-    if not jnp.issubdtype(x0.dtype, jnp.floating):
-        x0 = x0.astype(float)
     jac_fn = jax.jacfwd(fn) if jac is None else jac
     if free is not None:
         free = jnp.asarray(free, bool)
@@ -165,13 +173,27 @@ def levenberg_marquardt(
             a = a + jnp.einsum("m,mpq->pq", r, hess_fn(x, args))
         return a
 
-    r0 = fn(x0, args)
-    j0 = jac_fn(x0, args)
-    cost0 = 0.5 * jnp.dot(r0, r0)
-    scale0 = jnp.diag(j0.T @ j0)
-
-    def cond_fn(state):
-        return (state["it"] < max_iter) & (~state["done"])
+    def init(x0):
+        x0 = jnp.asarray(x0)
+        if not jnp.issubdtype(x0.dtype, jnp.floating):
+            x0 = x0.astype(float)
+        r0 = fn(x0, args)
+        j0 = jac_fn(x0, args)
+        g0 = j0.T @ r0
+        return dict(
+            x=x0,
+            r=r0,
+            j=j0,
+            a=model_hessian(x0, r0, j0),
+            g=g0,
+            cost=0.5 * jnp.dot(r0, r0),
+            lam=jnp.asarray(lambda0, x0.dtype),
+            nu=jnp.asarray(2.0, x0.dtype),
+            scale=jnp.diag(j0.T @ j0),
+            it=jnp.asarray(0),
+            done=jnp.max(jnp.abs(g0)) <= gtol,
+            status=jnp.asarray(CONVERGED),
+        )
 
     def body(state):
         x, r, j, a, g, cost, lam, nu, scale = (
@@ -202,7 +224,7 @@ def levenberg_marquardt(
         lost_in_rounding = (~accept) & finite & (jnp.abs(pred) <= 64 * jnp.finfo(x.dtype).eps * cost)
         converged = converged | lost_in_rounding
         stalled = (~accept) & (~lost_in_rounding) & ((lam * nu > 1e16) | small_step)
-        new = dict(
+        return dict(
             x=jnp.where(accept, x_new, x),
             r=jnp.where(accept, r_new, r),
             j=jnp.where(accept, j_new, j),
@@ -216,45 +238,31 @@ def levenberg_marquardt(
             done=converged | stalled,
             status=jnp.where(converged, CONVERGED, jnp.where(stalled, STALLED, MAX_ITERATIONS)),
         )
-        return new
 
-    g0 = j0.T @ r0
-    init = dict(
-        x=x0,
-        r=r0,
-        j=j0,
-        a=model_hessian(x0, r0, j0),
-        g=g0,
-        cost=cost0,
-        lam=jnp.asarray(lambda0, x0.dtype),
-        nu=jnp.asarray(2.0, x0.dtype),
-        scale=scale0,
-        it=jnp.asarray(0),
-        done=jnp.max(jnp.abs(g0)) <= gtol,
-        status=jnp.asarray(CONVERGED),
-    )
-    out = jax.lax.while_loop(cond_fn, body, init)
-    finite = jnp.isfinite(out["cost"]) & jnp.all(jnp.isfinite(out["x"]))
-    # a stall with a tiny gradient is a converged solution, not a failure
-    status = jnp.where(
-        ~finite,
-        NONFINITE,
-        jnp.where(
-            (out["status"] == STALLED)
-            & (jnp.max(jnp.abs(out["j"].T @ out["r"])) <= 1e-8 * (1.0 + out["cost"])),
-            CONVERGED,
-            out["status"],
-        ),
-    )
-    return LMResult(
-        x=out["x"],
-        cost=out["cost"],
-        residuals=out["r"],
-        jac=out["j"],
-        iterations=out["it"],
-        status=status,
-        cond=condition_number(out["j"]),
-    )
+    def finish(out):
+        finite = jnp.isfinite(out["cost"]) & jnp.all(jnp.isfinite(out["x"]))
+        # a stall with a tiny gradient is a converged solution, not a failure
+        status = jnp.where(
+            ~finite,
+            NONFINITE,
+            jnp.where(
+                (out["status"] == STALLED)
+                & (jnp.max(jnp.abs(out["j"].T @ out["r"])) <= 1e-8 * (1.0 + out["cost"])),
+                CONVERGED,
+                out["status"],
+            ),
+        )
+        return LMResult(
+            x=out["x"],
+            cost=out["cost"],
+            residuals=out["r"],
+            jac=out["j"],
+            iterations=out["it"],
+            status=status,
+            cond=condition_number(out["j"]),
+        )
+
+    return init, body, finish
 
 
 def gauss_newton_covariance(

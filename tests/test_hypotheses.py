@@ -162,6 +162,66 @@ def test_grow_newton_round_is_scipys_minimum(face_trial):
         assert cost <= fresh.cost * (1 + 1e-8)
 
 
+def _lm_problems(face_trial, H=37, seed=0):
+    """H face-model problems on spread subsets of the trial's face samples, from starts
+    perturbed by very different amounts: some lanes converge in a few iterations, some
+    run long, some use up the budget."""
+    from contactjax.lm import levenberg_marquardt
+
+    tr, poses = face_trial
+    theta, n0, _ = _starts(tr)
+    rng = np.random.default_rng(seed)
+    face = np.flatnonzero(np.asarray(tr.state) == 2)
+    p, rot = np.asarray(poses.p), np.asarray(poses.rot)
+    k = 48
+    idx = np.stack([np.sort(rng.choice(face, k, replace=False)) for _ in range(H)])
+    used = rng.random((H, k)) > 0.1
+    scale = np.geomspace(1e-4, 3.0, H)[:, None] * np.array([0.05, 0.05, 2e-3, 2e-3, 5e-3])
+    x0 = np.asarray(theta[0])[None] + scale * rng.standard_normal((H, 5))
+    lane_args = (jnp.asarray(np.repeat(np.asarray(n0[:1]), H, 0)), jnp.asarray(p[idx]), jnp.asarray(rot[idx]),
+                 jnp.asarray(used))
+    ref = jax.jit(jax.vmap(lambda x, a: levenberg_marquardt(estimate.face_residuals, x, a, max_iter=30,
+                                                            jac=estimate.face_jacobian)))(jnp.asarray(x0), lane_args)
+    return jnp.asarray(x0), lane_args, ref
+
+
+@pytest.mark.parametrize("first,group", [(15, 16), (6, 5), (0, 37), (30, 16), (15, 64)])
+def test_lm_lanes_equal_one_loop_over_all_lanes(face_trial, first, group):
+    """All lanes for `first` iterations, then the unfinished ones `group` at a time: every
+    lane's solution is the one `vmap(levenberg_marquardt)` gives it (groups that do not
+    divide the lanes, a first phase of none or all of the budget)."""
+    from contactjax.hypotheses import _lm_lanes
+
+    x0, lane_args, ref = _lm_problems(face_trial)
+    it = np.asarray(ref.iterations)
+    # the problems are mixed: lanes that stop early, lanes that need the second phase,
+    # lanes that use the whole budget
+    assert np.sum(it <= 15) >= 10 and np.sum(it > 15) >= 10 and np.any(it == 30)
+    x = jax.jit(lambda x0, la: _lm_lanes(x0, la, (), 30, first, group))(x0, lane_args)
+    np.testing.assert_allclose(np.asarray(x), np.asarray(ref.x), rtol=1e-12, atol=1e-15)
+
+
+def test_grow_lanes_equal_per_hypothesis_growth(face_trial):
+    """The 'lm' growth (every hypothesis in lanes, `_lm_lanes` refits) against the
+    per-hypothesis `_grow_one` under vmap, for a subset refit and an all-sample one."""
+    from contactjax.hypotheses import _grow_lm_lanes, _grow_one
+
+    tr, poses = face_trial
+    theta, n0, _ = _starts(tr)
+    rng = np.random.default_rng(4)
+    H = 20
+    theta = jnp.asarray(np.repeat(np.asarray(theta), H // 2, 0) + 2e-3 * rng.standard_normal((H, 5)) * [5, 5, 1, 1, 1])
+    n0 = jnp.asarray(np.repeat(np.asarray(n0), H // 2, 0))
+    N = poses.t.shape[0]
+    p, rot = jnp.asarray(poses.p), jnp.asarray(poses.rot)
+    valid = jnp.asarray(rng.random(N) > 0.05)
+    for n_fit in (64, N):
+        ref = jax.jit(jax.vmap(lambda t, n, k=n_fit: _grow_one(t, n, p, rot, valid, 5e-5, 3, 30, 3.0, k)))(theta, n0)
+        out = jax.jit(lambda t, n, k=n_fit: _grow_lm_lanes(t, n, p, rot, valid, 5e-5, 3, 30, 3.0, k, 8, 8))(theta, n0)
+        np.testing.assert_allclose(np.asarray(out[0]), np.asarray(ref[0]), rtol=1e-10, atol=1e-13)
+        np.testing.assert_allclose(np.asarray(out[1]), np.asarray(ref[1]), rtol=0, atol=1e-12)
+
+
 def test_grow_method_errors():
     th = jnp.zeros((1, 5))
     n0 = jnp.array([[0.0, 0.0, 1.0]])
