@@ -581,6 +581,11 @@ def _batch_emissions(log_init, log_trans, log_emis, mask, lengths, fn):
     log_init, log_trans, log_emis, mask, lengths = _batch_inputs(
         log_init, log_trans, log_emis, mask, lengths, fn
     )
+    return (log_init, log_trans) + _mask_emissions(log_emis, mask, lengths)
+
+
+def _mask_emissions(log_emis, mask, lengths):
+    """(emis (B, T, K) with missing and padded steps zeroed, valid (B, T)) of validated inputs."""
     B, T, K = log_emis.shape
     if lengths is None:
         valid = jnp.ones((B, T), bool)
@@ -588,7 +593,7 @@ def _batch_emissions(log_init, log_trans, log_emis, mask, lengths, fn):
         valid = jnp.arange(T)[None, :] < jnp.clip(lengths, 1, T)[:, None]
     observed = valid if mask is None else valid & mask.astype(bool)
     emis = jnp.where(observed[:, :, None], log_emis, jnp.zeros((), log_emis.dtype))
-    return log_init, log_trans, emis, valid
+    return emis, valid
 
 
 def _batch_inputs(log_init, log_trans, log_emis, mask, lengths, fn):
@@ -719,12 +724,12 @@ def batched_viterbi(
     A tuple `(paths, log_probs)` of shapes `(B, T)` (int32) and `(B,)`, each
     row as `viterbi` would return for that trial.
     """
-    inputs = _batch_inputs(log_init, log_trans, log_emis, mask, lengths, "batched_viterbi")
-    if inputs[0].shape[0] <= _PACKED_MAX_K:
-        return _packed_viterbi(*inputs)
-    log_init, log_trans, emis, valid = _batch_emissions(
+    log_init, log_trans, log_emis, mask, lengths = _batch_inputs(
         log_init, log_trans, log_emis, mask, lengths, "batched_viterbi"
     )
+    if log_init.shape[0] <= _PACKED_MAX_K:
+        return _packed_viterbi(log_init, log_trans, log_emis, mask, lengths)
+    emis, valid = _mask_emissions(log_emis, mask, lengths)
     B, T, K = emis.shape
     if K > 64:
         return jax.vmap(viterbi, in_axes=(None, None, 0, None, 0))(

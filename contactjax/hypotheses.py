@@ -24,7 +24,7 @@ from jaxtyping import Array, Bool, Float
 from . import facefit
 from .estimate import face_jacobian, face_residuals
 from .geometry import angles_from_normal, dot3, normal_from_angles, safe_sqrt
-from .lm import _lm_parts, levenberg_marquardt
+from .lm import FTOL, GTOL, LAMBDA0, XTOL, _lm_parts, levenberg_marquardt
 from .lockstep import batchable
 
 #: most inliers a growth round refits to (``None``: all of them)
@@ -94,7 +94,7 @@ def _lm_lanes(x0, lane_args, shared, max_iter: int, first: int, group: int):
 
     def parts(la, sh):
         args = la[:1] + sh + la[1:] if sh else la
-        return _lm_parts(face_residuals, args, 1e-10, 1e-12, 1e-14, 1e-3, "gauss-newton", face_jacobian, None)
+        return _lm_parts(face_residuals, args, XTOL, FTOL, GTOL, LAMBDA0, "gauss-newton", face_jacobian, None)
 
     def run(state, la, sh, until):
         body = parts(la, sh)[1]

@@ -18,6 +18,9 @@ from jaxtyping import Array, Bool, Float, Int
 
 #: Status codes of :class:`LMResult`.
 CONVERGED, MAX_ITERATIONS, NONFINITE, STALLED = 0, 1, 2, 3
+#: Default stopping tolerances (relative step, relative cost decrease, gradient
+#: infinity norm) and initial relative damping of :func:`levenberg_marquardt`.
+XTOL, FTOL, GTOL, LAMBDA0 = 1e-10, 1e-12, 1e-14, 1e-3
 
 
 class LMResult(eqx.Module):
@@ -99,10 +102,10 @@ def levenberg_marquardt(
     args: Any = None,
     *,
     max_iter: int = 50,
-    xtol: float = 1e-10,
-    ftol: float = 1e-12,
-    gtol: float = 1e-14,
-    lambda0: float = 1e-3,
+    xtol: float = XTOL,
+    ftol: float = FTOL,
+    gtol: float = GTOL,
+    lambda0: float = LAMBDA0,
     hessian: str = "gauss-newton",
     jac: Callable[[Float[Array, " P"], Any], Float[Array, "M P"]] | None = None,
     free: Bool[Array, " P"] | None = None,
