@@ -147,19 +147,19 @@ def _decode(obs, obs_mask, table, log_init, log_trans, length=None, state_of=Non
     ``state_of`` maps sub-states of a duration-expanded chain to states (see
     :func:`task.expand_min_duration`); the path is returned in states.
     """
-    em = task.GaussianEmissions.from_table(table)
-    K = em.means.shape[0]
+    means, log_scales = task.GaussianEmissions.table_arrays(table)
+    K = means.shape[0]
     m = 1 if state_of is None else len(state_of) // K
     if m > 1 and np.array_equal(state_of, np.repeat(np.arange(K), m)):
         # the duration-expanded chain, decoded from its 4-state form with the structured
         # decoder: the dense chain's path, at O(K m) instead of O((K m)^2) work per step
         li4, lt4 = _collapse_min_duration(np.asarray(log_init), np.asarray(log_trans), K, m)
-        le, mask = _log_emissions(jnp.asarray(obs), jnp.asarray(obs_mask), em.means, em.log_scales, jnp.arange(K))
-        path, _ = _viterbi_md(jnp.asarray(li4), jnp.asarray(lt4), le, mask, length, min_duration=m)
+        le, mask = _log_emissions(obs, obs_mask, means, log_scales, np.arange(K))
+        path, _ = _viterbi_md(li4, lt4, le, mask, length, min_duration=m)
         return np.asarray(path)
     cols = np.arange(K) if state_of is None else np.asarray(state_of)
-    le, mask = _log_emissions(jnp.asarray(obs), jnp.asarray(obs_mask), em.means, em.log_scales, jnp.asarray(cols))
-    path, _ = _viterbi(jnp.asarray(log_init), jnp.asarray(log_trans), le, mask, length)
+    le, mask = _log_emissions(obs, obs_mask, means, log_scales, cols)
+    path, _ = _viterbi(np.asarray(log_init), np.asarray(log_trans), le, mask, length)
     path = np.asarray(path)
     return path if state_of is None else np.asarray(state_of)[path]
 
@@ -217,7 +217,7 @@ def _pooled_lm(step, theta0, sel: np.ndarray, rounds: int = 3, k: float = 4.0):
     inl = sel.copy()
     res = None
     for _ in range(rounds):
-        res, r_all = step(jnp.asarray(theta0), jnp.asarray(inl))
+        res, r_all = step(theta0, inl)
         theta0 = res.x
         r_all = np.asarray(r_all)
         r_all = r_all.reshape(sel.shape[0], -1)[:, 0]
@@ -267,13 +267,13 @@ def pool_face(poses: Poses, sel: np.ndarray, n_init, R_init, L_init):
     starts[:, 4] = Ls
     # on the selected samples only (gathered by sample_blocks): the masked rest adds nothing
     (pb, rotb, mb), = sample_blocks(poses.p, poses.rot, [sel], poses.p.shape[0])
-    ths, costs = (np.asarray(v) for v in _face_profile_L(jnp.asarray(starts), n0, pb, rotb, mb))
+    ths, costs = (np.asarray(v) for v in _face_profile_L(starts, n0, pb, rotb, mb))
     ok = np.isfinite(costs) & (ths[:, 3] > 0) & (ths[:, 3] < 0.05)
     if ok.any():
         theta0 = ths[np.flatnonzero(ok)[np.argmin(costs[ok])]]
     res, inl = _pooled_lm(lambda th, m: _face_pool_step(th, n0, p, rot, m), theta0, sel)
     th = np.asarray(res.x)
-    n, r = (np.asarray(v) for v in _face_normal_residuals(res.x, n0, p, rot, jnp.asarray(inl)))
+    n, r = (np.asarray(v) for v in _face_normal_residuals(res.x, n0, p, rot, inl))
     r = r[inl]
     s = float(np.sqrt(np.sum(r**2) / max(inl.sum() - 5, 1)))
     return (
@@ -470,7 +470,7 @@ def sample_blocks(p, rot, masks, n: int):
         sel = np.zeros(k, int)
         sel[: idx.size] = idx
         used = np.arange(k) < idx.size
-        out.append((p[sel], rot[sel], jnp.asarray(used)))
+        out.append((p[sel], rot[sel], used))
     return tuple(out)
 
 
@@ -489,7 +489,7 @@ def _state_subsets(poses: Poses, sels, k: int):
         sub = spread_indices(m, k)
         idx[j * k : j * k + sub.size] = sub
         masks[j][j * k : j * k + sub.size] = True
-    return jnp.asarray(poses.p[idx]), jnp.asarray(poses.rot[idx]), masks
+    return poses.p[idx], poses.rot[idx], masks
 
 
 def _plausible(th, prev, check_rh: bool = True) -> bool:
@@ -552,20 +552,19 @@ def pool_joint(
     # Each state's samples in their own block, so a sample costs only its own state's
     # residual, and a stage leaves out the states it does not use
     if ps is p:
-        full = [(p, rot, jnp.asarray(m)) for m in ssels]
+        full = [(p, rot, m) for m in ssels]
     else:
         kb = POOL_START_SAMPLES
-        full = [(ps[j * kb : (j + 1) * kb], rots[j * kb : (j + 1) * kb], jnp.asarray(ssels[j][j * kb : (j + 1) * kb]))
+        full = [(ps[j * kb : (j + 1) * kb], rots[j * kb : (j + 1) * kb], ssels[j][j * kb : (j + 1) * kb])
                 for j in range(3)]
     empty = (full[0][0][:0], full[0][1][:0], full[0][2][:0])
 
     def fit_starts(starts, masks, free):
         # three block layouts (stages 1-3, 4, the full fit) for the five fits, whose free
         # parameters are an array: each (layout, number of starts) is one compiled program
-        blocks = tuple(empty if m is none else (b[0], b[1], jnp.zeros_like(b[2])) if m is off else b
+        blocks = tuple(empty if m is none else (b[0], b[1], np.zeros_like(b[2])) if m is off else b
                        for b, m in zip(full, masks))
-        th, cost = _joint_fit_blocks(jnp.asarray(starts), jnp.asarray(n0), blocks, jnp.asarray(scales),
-                                     jnp.asarray(np.isin(np.arange(8), free)))
+        th, cost = _joint_fit_blocks(starts, n0, blocks, scales, np.isin(np.arange(8), free))
         return np.asarray(th), np.asarray(cost)
 
     def best_start(factors):
@@ -591,8 +590,7 @@ def pool_joint(
     for _ in range(rounds):
         # each state's inliers in their own block: a sample costs only its own residual
         th, res, r_all = _joint_fit_trim(
-            jnp.asarray(theta), jnp.asarray(n0), sample_blocks(poses.p, poses.rot, inl, N),
-            jnp.asarray(scales), p, rot,
+            theta, n0, sample_blocks(poses.p, poses.rot, inl, N), scales, p, rot,
         )
         if _DEBUG:
             print("   joint", np.round(np.asarray(th), 5), "scales", scales)
@@ -628,7 +626,7 @@ def properties_from_fit(theta, res, n0, scales_used_counts):
     s2 = 2.0 * float(res.cost) / max(m - P, 1)
     cov = s2 * np.linalg.pinv(J.T @ J)
 
-    out, Jo = (np.asarray(v) for v in _outputs_and_jacobian(jnp.asarray(theta), jnp.asarray(n0)))
+    out, Jo = (np.asarray(v) for v in _outputs_and_jacobian(theta, n0))
     cov_o = Jo @ cov @ Jo.T
     std = np.sqrt(np.clip(np.diag(cov_o), 0.0, None))
     props = {
@@ -760,7 +758,7 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
     e3 = sliding_min(z3, half)
     c_prior = np.asarray(hole_centre(geom, 0.0, 0.0))
     g2, _, tl = (np.asarray(v) for v in _sample_features(
-        P_, R_, geom.n, geom.d, geom.R, geom.L, jnp.asarray(c_prior), jnp.asarray(R / cfg.rh_ratio)))
+        P_, R_, geom.n, geom.d, geom.R, geom.L, c_prior, R / cfg.rh_ratio))
     obs = np.stack([np.arcsinh(g2 / (4 * sigma)), np.where(np.isfinite(e3), e3, 0.0), _tilt_feature(tl)], axis=1)
     Np = valid.shape[0]
     om = np.stack([np.ones(Np, bool), np.isfinite(e3), np.ones(Np, bool)], axis=1)
@@ -788,13 +786,13 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
         last_fit = (np.where(valid, path, -1), n0, fit)
         theta, _, scales, _ = fit
         # re-centre the normal's chart on the new estimate
-        theta, n0, c = (np.asarray(v) for v in _recentre(jnp.asarray(theta), jnp.asarray(n0)))
+        theta, n0, c = (np.asarray(v) for v in _recentre(theta, n0))
         geom = PegPlane(n=jnp.asarray(n0), d=jnp.asarray(theta[2]), R=jnp.asarray(theta[3]), L=jnp.asarray(theta[4]))
         sigma = max(float(scales[0]), 1e-7)
         if k > cfg.max_passes:
             break
         g2, g3, tl = (np.asarray(v) for v in _sample_features(
-            P_, R_, geom.n, geom.d, geom.R, geom.L, jnp.asarray(c), jnp.asarray(theta[7])))
+            P_, R_, geom.n, geom.d, geom.R, geom.L, c, theta[7]))
         if hmm is None:
             obs = np.stack([np.arcsinh(g2 / (4 * sigma)), np.arcsinh(g3 / (4 * sigma)), _tilt_feature(tl)], axis=1)
             new_path = _decode(obs, np.ones_like(obs, bool), task.PASS3_EMISSIONS, li, lt, N, state_of)
@@ -943,16 +941,14 @@ def _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, n_hyp=24, gr
     n0 = np.repeat(np.asarray(normals)[idx_w], len(HYP_LENGTHS), axis=0)
     idx = np.repeat(idx_w, len(HYP_LENGTHS))
     Ls = np.tile(np.asarray(HYP_LENGTHS), len(idx_w))
-    hyp = np.asarray(_window_dR(jnp.asarray(n0), jnp.asarray(Ls), win.p[idx], win.rot[idx], win.mask[idx]))
-    p = jnp.asarray(poses.p)
-    rot = jnp.asarray(poses.rot)
-    valid = poses.valid if poses.valid is not None else np.ones(p.shape[0], bool)
+    hyp = np.asarray(_window_dR(n0, Ls, win.p[idx], win.rot[idx], win.mask[idx]))
+    valid = poses.valid if poses.valid is not None else np.ones(poses.p.shape[0], bool)
     thg, g = grow_face_hypotheses(
-        jnp.asarray(hyp), jnp.asarray(n0), p, rot, jnp.asarray(valid), sigma0, method=grow_method
+        hyp, n0, poses.p, poses.rot, valid, sigma0, method=grow_method
     )
     thg, g = np.asarray(thg), np.asarray(g)
     a = poses.rot[:, :, 2]
-    normals_g = np.asarray(_normals_from_angles(jnp.asarray(thg[:, :2]), jnp.asarray(n0)))
+    normals_g = np.asarray(_normals_from_angles(thg[:, :2], n0))
     ranked = []
     for h in range(len(idx)):
         R, L = thg[h, 3], thg[h, 4]

@@ -91,8 +91,15 @@ class GaussianEmissions(eqx.Module):
     @classmethod
     def from_table(cls, table) -> "GaussianEmissions":
         """Build from ``[[(mean, sd), ...per feature], ...per state]``."""
+        means, log_scales = cls.table_arrays(table)
+        return cls(means=jnp.asarray(means), log_scales=jnp.asarray(log_scales))
+
+    @staticmethod
+    def table_arrays(table) -> tuple[np.ndarray, np.ndarray]:
+        """``(means (K, D), log_scales (K, D))`` of a ``from_table`` table, as numpy arrays
+        (for passing straight to a jitted kernel: a ``jnp.asarray`` each costs an eager dispatch)."""
         arr = np.asarray(table, float)
-        return cls(means=jnp.asarray(arr[..., 0]), log_scales=jnp.asarray(np.log(arr[..., 1])))
+        return arr[..., 0], np.log(arr[..., 1])
 
 
 # Pass 1: one feature, z = log(RMS of the free-plane face fit / noise scale); states (other, face).

@@ -62,3 +62,16 @@ def test_min_duration_forbids_short_detours_brute_force():
     # without the expansion the detour is taken
     path1, _ = hmm.viterbi(jnp.asarray(task.safe_log(pi)), jnp.asarray(task.safe_log(A)), jnp.asarray(le))
     assert np.any(np.asarray(path1) == 1)
+
+
+def test_emission_table_arrays_are_the_table_means_and_log_sds():
+    """`table_arrays` (what the pipeline hands its kernels) against the table itself, and
+    `from_table` holds the same numbers."""
+    table = [[(2.0, 1.5), (0.1, 0.5)], [(-1.0, 0.25), (3.0, 2.0)]]
+    means, log_scales = task.GaussianEmissions.table_arrays(table)
+    assert isinstance(means, np.ndarray) and isinstance(log_scales, np.ndarray)
+    np.testing.assert_array_equal(means, [[2.0, 0.1], [-1.0, 3.0]])
+    np.testing.assert_allclose(np.exp(log_scales), [[1.5, 0.5], [0.25, 2.0]], rtol=1e-15)
+    em = task.GaussianEmissions.from_table(table)
+    np.testing.assert_array_equal(np.asarray(em.means), means)
+    np.testing.assert_array_equal(np.asarray(em.log_scales), log_scales)
