@@ -22,12 +22,17 @@ around state means, turned into log densities (every sub-state of a state shares
 its state's emission). Paths are asserted identical across the three; log
 likelihoods and posteriors within tolerance (printed).
 
+With ``--devices N`` the K = 4 batch is also decoded by ``hmm.batched_viterbi`` with
+its trials split over N devices by ``jax.shard_map`` (on the CPU: N host devices, set
+before JAX starts), its paths checked against hmmlearn's.
+
 Timing: compile = first call minus the best steady call; steady = best of
 ``--repeats`` calls (the machine is shared; best-of-k is the least disturbed).
 Ratios are from the same run. Run from the repository root::
 
     python benchmarks/bench_hmm.py                       # ~3-6 min on 2 cores
     python benchmarks/bench_hmm.py --quick --out hmm.json
+    python benchmarks/bench_hmm.py --singles '' --singles-k48 '' --no-fb --devices 2
 """
 
 from __future__ import annotations
@@ -41,11 +46,24 @@ import time
 
 import numpy as np
 
-import contactjax  # noqa: F401  (float64)
-import jax
-import jax.numpy as jnp
 
-from contactjax import hmm, task
+def _prelude_devices(argv):
+    """``--devices N`` on the CPU needs N host devices before JAX starts."""
+    if "--devices" in argv:
+        n = int(argv[argv.index("--devices") + 1])
+        flags = os.environ.get("XLA_FLAGS", "")
+        if "xla_force_host_platform_device_count" not in flags and n > 1:
+            os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
+_prelude_devices(sys.argv)
+
+import contactjax  # noqa: E402, F401  (float64)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
+
+from contactjax import hmm, task  # noqa: E402
 
 
 # --------------------------------------------------------------------------- models and data
@@ -144,6 +162,19 @@ def ours_fns():
     return vit, bvit, post, bpost
 
 
+def ours_sharded(n_devices: int):
+    """``(jit(shard_map(hmm.batched_viterbi)), put)`` over the first ``n_devices`` devices:
+    each device decodes its share of the trials; ``put`` shards a (B, T, K) array."""
+    devs = jax.devices()[:n_devices]
+    if len(devs) < n_devices:
+        raise SystemExit(f"--devices {n_devices}: JAX sees {len(jax.devices())} device(s)")
+    mesh = Mesh(np.array(devs), ("trials",))
+    spec = PartitionSpec("trials")
+    fn = jax.jit(jax.shard_map(hmm.batched_viterbi, mesh=mesh, in_specs=(PartitionSpec(), PartitionSpec(), spec),
+                               out_specs=(spec, spec), check_vma=False))
+    return fn, lambda x: jax.device_put(x, NamedSharding(mesh, spec))
+
+
 def dynamax_fns():
     from dynamax.hidden_markov_model import hmm_posterior_mode, hmm_smoother
 
@@ -186,7 +217,7 @@ def hmmlearn_posteriors(pi, A, le):
 # --------------------------------------------------------------------------- one case
 
 
-def run_case(name, pi, A, le, repeats, do_dynamax=True, do_fb=True, skip_slow_s=None, base=None):
+def run_case(name, pi, A, le, repeats, do_dynamax=True, do_fb=True, skip_slow_s=None, base=None, devices=1):
     """Time Viterbi (and forward-backward) for one (T, K) or (B, T, K) emission array.
 
     ``base = (pi4, A4, m)``: the chain is ``task.expand_min_duration(pi4, A4, m)``;
@@ -211,6 +242,16 @@ def run_case(name, pi, A, le, repeats, do_dynamax=True, do_fb=True, skip_slow_s=
     same_hl = bool(np.array_equal(p_ours, p_hl))
     row["viterbi_paths_equal_hmmlearn"] = same_hl
     row["viterbi_logp_maxdiff_hmmlearn"] = float(np.max(np.abs(np.asarray(lp_ours) - lp_hl)))
+    if batch and devices > 1 and base is None:
+        # the same batched_viterbi, the trials split over `devices` devices by shard_map;
+        # the emissions are put sharded beforehand, as the one-device input is put on its device
+        if le.shape[0] % devices:
+            raise SystemExit(f"--devices {devices}: the batch of {le.shape[0]} trials does not split evenly")
+        f_sh, put = ours_sharded(devices)
+        sle = put(le)
+        c, t, ts, (p_sh, _) = best_of(lambda: f_sh(jlpi, jlA, sle), repeats)
+        row["viterbi_sharded"] = dict(compile_s=c - t, steady_s=t, all_s=ts, devices=devices)
+        row["viterbi_sharded_paths_equal_hmmlearn"] = bool(np.array_equal(np.asarray(p_sh), p_hl))
     if base is not None:
         pi4, A4, m = base
         s_vit, s_bvit = ours_structured_fns(m)
@@ -265,7 +306,7 @@ def check_row(row, ll_rtol=1e-9, post_atol=1e-6, post_atol_dynamax=1e-5):
     post_atol, post_atol_dynamax = post_atol * grow, post_atol_dynamax * grow
     bad = []
     for k in ("viterbi_paths_equal_hmmlearn", "viterbi_paths_equal_dynamax",
-              "viterbi_structured_paths_equal_hmmlearn"):
+              "viterbi_structured_paths_equal_hmmlearn", "viterbi_sharded_paths_equal_hmmlearn"):
         if k in row and not row[k]:
             bad.append(k)
     for k, tol in (
@@ -288,7 +329,8 @@ def fmt_s(x):
     return f"{x * 1e3:.2f} ms" if x < 1 else f"{x:.2f} s"
 
 
-ALG_NAMES = {"viterbi": "Viterbi", "structured": "Viterbi, structured chain", "fb": "fwd-bwd"}
+ALG_NAMES = {"viterbi": "Viterbi", "structured": "Viterbi, structured chain", "sharded": "Viterbi, sharded",
+             "fb": "fwd-bwd"}
 
 
 def table(rows):
@@ -299,9 +341,9 @@ def table(rows):
     lines = [hdr, "|" + "---|" * (hdr.count("|") - 1)]
     for r in rows:
         K = r["shape"][-1]
-        for alg in ("viterbi", "structured", "fb"):
-            if alg == "structured":
-                o, h, d = r.get("viterbi_structured"), r.get("viterbi_hmmlearn"), r.get("viterbi_dynamax")
+        for alg in ("viterbi", "structured", "sharded", "fb"):
+            if alg in ("structured", "sharded"):
+                o, h, d = r.get(f"viterbi_{alg}"), r.get("viterbi_hmmlearn"), r.get("viterbi_dynamax")
             else:
                 o, h, d = r.get(f"{alg}_ours"), r.get(f"{alg}_hmmlearn"), r.get(f"{alg}_dynamax")
             if o is None:
@@ -314,6 +356,8 @@ def table(rows):
                     eq += "/" + ("yes" if r["viterbi_paths_equal_dynamax"] else "NO")
             elif alg == "structured":
                 eq = ("yes" if r["viterbi_structured_paths_equal_hmmlearn"] else "NO") + " (sub-states, vs hmmlearn)"
+            elif alg == "sharded":
+                eq = ("yes" if r["viterbi_sharded_paths_equal_hmmlearn"] else "NO") + f" (on {o['devices']} devices, vs hmmlearn)"
             else:
                 eq = f"loglik {r['fb_loglik_maxreldiff_hmmlearn']:.0e}, post {r['fb_post_maxabsdiff_hmmlearn']:.0e}"
             lines.append(
@@ -339,6 +383,9 @@ def main(argv=None):
     ap.add_argument("--no-dynamax", action="store_true")
     ap.add_argument("--no-fb", action="store_true", help="Viterbi only")
     ap.add_argument("--quick", action="store_true", help="tiny sizes (smoke run)")
+    ap.add_argument("--devices", type=int, default=1,
+                    help="also time the K=4 batch Viterbi with its trials sharded over N devices "
+                         "(on the CPU: N host devices, one per core)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", "--json", dest="out", default=None, help="write all figures to this JSON file")
     args = ap.parse_args(argv)
@@ -370,7 +417,8 @@ def main(argv=None):
         base = None
         if mdur > 1:
             base = (task.initial_probabilities("flexible"), task.transition_matrix("flexible", 0.04), mdur)
-        row = run_case(name, pi, A, le, reps, do_dynamax=not args.no_dynamax, do_fb=not args.no_fb, base=base)
+        row = run_case(name, pi, A, le, reps, do_dynamax=not args.no_dynamax, do_fb=not args.no_fb, base=base,
+                       devices=args.devices)
         row["repeats"] = reps
         row["min_duration"] = mdur
         rows.append(row)
@@ -396,6 +444,13 @@ def main(argv=None):
         B, T = r["shape"][0], r["shape"][1]
         msg += f"; {B * T / o / 1e6:.1f} M samples/s"
         print(msg)
+        if "viterbi_sharded" in r:
+            o = r["viterbi_sharded"]["steady_s"]
+            msg = (f"- {r['case']} K={r['shape'][-1]} Viterbi on {r['viterbi_sharded']['devices']} devices: "
+                   f"{h / o:.1f}x hmmlearn (target >= 10x)")
+            if "viterbi_dynamax" in r:
+                msg += f", {r['viterbi_dynamax']['steady_s'] / o:.1f}x dynamax (target >= 5x)"
+            print(msg + f"; {B * T / o / 1e6:.1f} M samples/s")
         if "viterbi_structured" in r:
             o = r["viterbi_structured"]["steady_s"]
             msg = f"- {r['case']} K={r['shape'][-1]} Viterbi, structured min-duration decoder: {h / o:.1f}x hmmlearn"

@@ -44,3 +44,46 @@ def test_bench_hmm_core_agrees_with_references(m):
         rows.append(row)
     table = B.table(rows)
     assert table.count("\n") == 1 + 2 * len(rows)
+
+
+def test_check_cpu_concurrency_script_runs_and_reports(tmp_path):
+    """`benchmarks/check_cpu_concurrency.py` on a size that has always run concurrently
+    here (16 windows): both threads finish every call, the JSON says so, exit status 0."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "c.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "check_cpu_concurrency.py"), "--windows", "16",
+         "--calls", "2", "--timeout", "120", "--json", str(out)],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    rep = json.loads(out.read_text())
+    assert rep == json.loads(proc.stdout.strip().splitlines()[-1])
+    assert rep["mode"] == "threads" and rep["windows"] == 16 and not rep["hung"]
+    assert rep["calls_done"] == [2, 2]
+
+
+def test_bench_hmm_sharded_row_decodes_the_same_paths(tmp_path):
+    """`bench_hmm.py --devices 2` (two CPU host devices, set before JAX starts in the
+    script's own process): the K = 4 batch gets a sharded row whose paths equal
+    hmmlearn's, and the script's checks pass (exit 0)."""
+    pytest.importorskip("hmmlearn")
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "h.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_hmm.py"), "--quick", "--devices", "2", "--no-fb",
+         "--no-dynamax", "--singles", "", "--singles-k48", "", "--out", str(out)],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    rows = json.loads(out.read_text())["rows"]
+    k4 = [r for r in rows if r["case"].startswith("batch") and r["shape"][-1] == 4]
+    assert len(k4) == 1 and k4[0]["viterbi_sharded"]["devices"] == 2
+    assert k4[0]["viterbi_sharded_paths_equal_hmmlearn"] is True
+    assert "Viterbi, sharded" in proc.stdout
