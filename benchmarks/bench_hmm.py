@@ -49,10 +49,13 @@ import numpy as np
 
 def _prelude_devices(argv):
     """``--devices N`` on the CPU needs N host devices before JAX starts."""
-    if "--devices" in argv:
+    try:
         n = int(argv[argv.index("--devices") + 1])
+    except (ValueError, IndexError):  # absent or malformed: argparse says what is wrong
+        return
+    if n > 1:
         flags = os.environ.get("XLA_FLAGS", "")
-        if "xla_force_host_platform_device_count" not in flags and n > 1:
+        if "xla_force_host_platform_device_count" not in flags:
             os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
 
 
