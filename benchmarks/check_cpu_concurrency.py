@@ -34,7 +34,7 @@ import time
 
 def _prelude(argv):
     """``--mode devices`` needs two host devices before JAX starts."""
-    if "devices" in argv:
+    if "devices" in argv or "--mode=devices" in argv:
         flags = os.environ.get("XLA_FLAGS", "")
         if "xla_force_host_platform_device_count" not in flags:
             os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count=2".strip()
@@ -57,8 +57,7 @@ def trial_windows(windows: int, seed: int = 0):
     poses0 = segment.prepare_poses(tr, cfg.max_rate)
     n = poses0.t.shape[0]
     dt = float(np.median(np.diff(poses0.t)))
-    win = estimate.make_windows(segment.pad_poses(poses0, segment.bucket_size(n)),
-                                max(cfg.window_s, segment.MIN_WINDOW_SAMPLES * dt))
+    win = estimate.make_windows(segment.pad_poses(poses0, segment.bucket_size(n)), segment.window_length(cfg, dt))
     if windows > win.p.shape[0]:
         raise SystemExit(f"--windows {windows}: the simulated trial has only {win.p.shape[0]} windows")
     return jax.tree_util.tree_map(lambda x: x[:windows], win)

@@ -649,6 +649,13 @@ def properties_from_fit(theta, res, n0, scales_used_counts):
 # --------------------------------------------------------------------------- pipeline
 
 
+def window_length(cfg: AnalysisConfig, dt: float) -> float:
+    """The window length (s) `analyze` fits: ``cfg.window_s``, but never fewer than
+    ``MIN_WINDOW_SAMPLES`` samples at the analysis step ``dt`` (s): a five-parameter fit
+    needs them (0.5 s at 25 Hz is only 13)."""
+    return max(cfg.window_s, MIN_WINDOW_SAMPLES * dt)
+
+
 def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Result:
     """Segment one trial into contact states and estimate the contact geometry.
 
@@ -685,9 +692,7 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
     poses0 = prepare_poses(trial, cfg.max_rate)
     N = poses0.t.shape[0]
     dt = float(np.median(np.diff(poses0.t)))
-    # windows are given in seconds, but never fewer than MIN_WINDOW_SAMPLES samples
-    # (a five-parameter fit needs them: 0.5 s at 25 Hz is only 13)
-    window_s = max(cfg.window_s, MIN_WINDOW_SAMPLES * dt)
+    window_s = window_length(cfg, dt)
     half = max(2, int(round(0.5 * window_s / dt)))
     # pad to a bucket so trials of similar length reuse the compiled programs
     poses = pad_poses(poses0, bucket_size(N))
