@@ -504,12 +504,56 @@ def read_json(path: str | os.PathLike) -> dict:
     return _read_json(path, ResultError)
 
 
+#: JSON scalars the encoders write as they are (exact types: numpy scalars are not among them)
+_PLAIN_SCALARS = frozenset({int, float, bool, str, type(None)})
+_NUMBERS = frozenset({int, float, bool, type(None)})
+
+
+def dumps_indent1(obj: Any) -> str:
+    """``json.dumps(obj, indent=1, default=...)``, character for character, but fast on long
+    lists of numbers.
+
+    With ``indent`` set, the standard library encodes in pure Python, one call per
+    element: writing a result file with its per-sample diagnostics took ~40 ms a trial.
+    Here a list of plain numbers (``int``, ``float``, ``bool``, ``None``) goes through
+    the C encoder in one call and is laid out one element a line as ``indent=1`` does;
+    dicts with string keys are laid out here; anything else (numpy values, non-string
+    keys, nested lists) is encoded by ``json.dumps(..., indent=1)`` itself, shifted to
+    its depth. NaN and infinities are written as ``json.dumps`` writes them.
+    """
+    parts: list[str] = []
+    _encode_indent1(obj, 0, parts)
+    return "".join(parts)
+
+
+def _encode_indent1(obj: Any, level: int, parts: list[str]) -> None:
+    t = type(obj)
+    if t is dict and obj and all(type(k) is str for k in obj):
+        inner = "\n" + " " * (level + 1)
+        sep = "{" + inner
+        for k, v in obj.items():
+            parts.append(sep + json.dumps(k) + ": ")
+            _encode_indent1(v, level + 1, parts)
+            sep = "," + inner
+        parts.append("\n" + " " * level + "}")
+    elif t in (list, tuple) and obj and all(type(v) in _NUMBERS for v in obj):
+        inner = "\n" + " " * (level + 1)
+        # numbers hold no commas: the compact encoding splits into its elements
+        body = json.dumps(list(obj), separators=(",", ":"))[1:-1]
+        parts.append("[" + inner + ("," + inner).join(body.split(",")) + "\n" + " " * level + "]")
+    else:
+        # JSON text has no raw newlines inside strings: every one is layout, shifted here
+        text = json.dumps(obj, indent=1, default=_json_default)
+        parts.append(text.replace("\n", "\n" + " " * level) if level else text)
+
+
 def _to_jsonable(obj: Any) -> Any:
     """Recursively convert numpy (and array-like) values to plain JSON types."""
     if isinstance(obj, dict):
         return {_json_key(k): _to_jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_to_jsonable(v) for v in obj]
+        # plain scalars (most of a result's per-sample lists) need no call each
+        return [v if type(v) in _PLAIN_SCALARS else _to_jsonable(v) for v in obj]
     if isinstance(obj, (np.ndarray, np.generic)):
         return obj.tolist()
     if isinstance(obj, os.PathLike):
@@ -581,9 +625,10 @@ def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
     p = Path(path)
     data = _to_jsonable(obj)
 
+    text = dumps_indent1(data) + "\n"
+
     def _write(fh: Any) -> None:
-        json.dump(data, fh, indent=1, default=_json_default)
-        fh.write("\n")
+        fh.write(text)
 
     _atomic_write(p, _write, "w")
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -11,13 +12,28 @@ import numpy as np
 from .io import write_json_atomic
 
 
+#: values `_jsonable` keeps as they are (exact types; floats may be NaN, so not among them)
+_AS_IS = frozenset({int, bool, str, type(None)})
+
+
 def _jsonable(x):
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [v if type(v) in _AS_IS else _jsonable(v) for v in x]
     if isinstance(x, np.ndarray):
+        if x.dtype.kind in "iub":
+            return x.tolist()  # plain ints and bools at any depth
+        if x.dtype.kind == "f":
+            ok = np.isfinite(x)
+            if ok.all():
+                return x.tolist()
+            o = x.astype(object)  # Python floats, the non-finite ones replaced by None
+            o[~ok] = None
+            return o.tolist()
         return _jsonable(x.tolist())
+    if type(x) is float:
+        return x if math.isfinite(x) else None
     if isinstance(x, (np.floating, float)):
         v = float(x)
         return v if np.isfinite(v) else None

@@ -87,3 +87,18 @@ def test_bench_hmm_sharded_row_decodes_the_same_paths(tmp_path):
     assert len(k4) == 1 and k4[0]["viterbi_sharded"]["devices"] == 2
     assert k4[0]["viterbi_sharded_paths_equal_hmmlearn"] is True
     assert "Viterbi, sharded" in proc.stdout
+
+
+def test_bench_results_io_writes_the_same_bytes_as_the_standard_library(tmp_path, capsys):
+    """`benchmarks/bench_results_io.py --synthetic` on a short stand-in trial: both writers'
+    files are byte-identical (the script's own check, exit status 0) and the table renders."""
+    import json
+
+    B = _load("bench_results_io")
+    out = tmp_path / "io.json"
+    assert B.main(["--synthetic", "--trials", "2", "--duration", "8", "--repeats", "1", "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert [r["diagnostics"] for r in rep["rows"]] == [False, True]
+    assert all(r["identical"] for r in rep["rows"])
+    assert rep["rows"][1]["bytes"] > rep["rows"][0]["bytes"]
+    assert capsys.readouterr().out.count("\n| ") == 3

@@ -443,6 +443,88 @@ def test_write_json_atomic_converts_numpy(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["res.json"]
 
 
+def _random_json_value(rng, depth=0):
+    """Nested dicts and lists of everything write_json_atomic may meet (numpy values too)."""
+    k = rng.integers(0, 12 if depth < 4 else 6)
+    if k == 0:
+        return float(rng.choice([0.0, -0.0, 1e-300, 1e300, np.nan, np.inf, -np.inf, rng.normal()]))
+    if k == 1:
+        return int(rng.integers(-10**12, 10**12))
+    if k == 2:
+        return [True, False, None, "a, b", "new\nline", "\u00e9\u2603 \"q\""][rng.integers(0, 6)]
+    if k == 3:
+        return np.float64(rng.normal()) if rng.random() < 0.5 else np.int64(rng.integers(-9, 9))
+    if k == 4:
+        return rng.normal(size=rng.integers(0, 4)).round(3)
+    if k == 5:
+        return np.float32(rng.normal())
+    if k in (6, 7):  # a long list of plain numbers, NaN among them, as a per-sample trace
+        x = rng.normal(size=rng.integers(0, 40)) * 10.0 ** rng.integers(-9, 9)
+        x[rng.random(x.shape) < 0.1] = np.nan
+        out = x.tolist()
+        return out + [1, True, None] if rng.random() < 0.5 else out
+    n = int(rng.integers(0, 5))
+    if k in (8, 9):
+        return [_random_json_value(rng, depth + 1) for _ in range(n)] if k == 8 else tuple(
+            _random_json_value(rng, depth + 1) for _ in range(n))
+    keys = [f"k{i}" for i in range(n)] + ([3, 1.5, True, None] if k == 11 else [])
+    return {key: _random_json_value(rng, depth + 1) for key in keys}
+
+
+def test_dumps_indent1_is_json_dumps_indent1_character_for_character():
+    """The fast writer against the standard library's own ``indent=1`` output."""
+    rng = np.random.default_rng(0)
+    values = [_random_json_value(rng) for _ in range(300)]
+    values += [{}, [], (), {"a": {}}, {"a": []}, [[], {}], 1.0, "x", None, [1.5, -2, False],
+               {"deep": {"er": [[1.0, 2.0], [3.0, float("nan")]]}}]
+    kinds = set()
+    for v in values:
+        kinds.add(type(v).__name__)
+        assert cio.dumps_indent1(v) == json.dumps(v, indent=1, default=cio._json_default), v
+    assert {"dict", "list", "tuple", "float"} <= kinds
+
+
+def test_result_to_dict_turns_numpy_into_plain_json_and_non_finite_into_null():
+    """Result.to_dict against an element-by-element conversion written here."""
+    from contactjax.results import Result
+
+    def reference(x):
+        if isinstance(x, dict):
+            return {str(k): reference(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple, np.ndarray)):
+            return [reference(v) for v in x]
+        if isinstance(x, (bool, np.bool_)):
+            return bool(x)
+        if isinstance(x, (int, np.integer)):
+            return int(x)
+        if isinstance(x, (float, np.floating)):
+            return float(x) if np.isfinite(x) else None
+        return x
+
+    rng = np.random.default_rng(1)
+    trace = rng.normal(size=50)
+    trace[[3, 17]] = [np.nan, -np.inf]
+    diag = {
+        "face_gap": trace, "finite": rng.normal(size=(4, 3)), "f32": trace.astype(np.float32),
+        "nested_bad": np.array([[1.0, np.inf], [np.nan, 2.0]]), "ints": np.arange(5, dtype=np.int32),
+        "flags": np.array([True, False]), "scalar": np.float64(np.nan), "n": np.int64(4),
+        "list": [1.0, float("nan"), 2, None, np.float32(3.0), "s"], "empty": np.zeros(0),
+    }
+    res = Result(name="t", states=np.array([1, 2, 2, 4]), properties={"peg_radius": np.float64(0.005),
+                 "hole_center": np.array([0.1, np.nan, 0.3])}, uncertainties={"peg_radius": float("inf")},
+                 passes={"hmm1": np.array([0, 2, 2, 0])}, diagnostics=diag, config={"window_s": 0.5})
+    got = res.to_dict()
+    want = reference({"name": "t", "states": [1, 2, 2, 4], "properties": res.properties,
+                      "uncertainties": res.uncertainties, "passes": res.passes, "config": res.config,
+                      "timings": {}, "diagnostics": diag})
+    assert got == want
+    assert got["diagnostics"]["face_gap"][3] is None and got["diagnostics"]["nested_bad"][1][0] is None
+    # plain Python types only: what json writes without a default hook
+    assert json.loads(json.dumps(got, allow_nan=False)) == got
+    assert type(got["diagnostics"]["ints"][0]) is int and type(got["diagnostics"]["flags"][0]) is bool
+    assert "diagnostics" not in res.to_dict(diagnostics=False)
+
+
 def test_write_json_atomic_failure_keeps_old_file(tmp_path):
     path = tmp_path / "keep.json"
     write_json_atomic(path, {"v": 1})
