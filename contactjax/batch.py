@@ -7,8 +7,9 @@ analyses each bucket in chunks under a :class:`~contactjax.lockstep.Lockstep`:
 every kernel call of the chunk's trials runs as one ``jit(vmap)`` batch, its
 trial axis sharded over the given devices. Each trial's result JSON is written
 atomically as soon as its chunk finishes, and ``summary.csv`` is rewritten
-(atomically) after every chunk, so an interrupted run loses at most one chunk
-and ``resume=True`` skips every trial whose result file exists and is valid.
+(atomically) after the first chunk, then every few seconds and at the end, so an
+interrupted run loses at most one chunk of results and ``resume=True`` skips every
+trial whose result file exists and is valid (and writes the whole summary again).
 """
 
 from __future__ import annotations
@@ -168,6 +169,11 @@ def write_summary(path: Path, rows: Sequence[dict]) -> None:
     _atomic_write(Path(path), lambda fh: fh.write(text), "w")
 
 
+#: seconds between rewrites of ``summary.csv`` while a batch runs (it is also written
+#: after the first chunk and at the end)
+SUMMARY_EVERY_S = 5.0
+
+
 def run_batch(
     inputs: Iterable[str | os.PathLike],
     out_dir: str | os.PathLike,
@@ -197,6 +203,9 @@ def run_batch(
     - `loader`: ``path -> Trial`` (default :func:`~contactjax.io.load_trial`).
     - `diagnostics`: keep per-sample diagnostics in the result files.
     - `summary_name`: file name of the summary in ``out_dir`` (one per process in multi-host runs).
+      It is written after the first chunk, then at most every ``SUMMARY_EVERY_S`` seconds
+      and at the end; the result files are written as each chunk finishes (what
+      ``resume`` reads).
 
     **Returns:** one :class:`TrialOutcome` per input file, in input order. A trial that
     fails to load or analyse is reported with ``status="failed"`` and its error; the
@@ -243,6 +252,7 @@ def run_batch(
 
     executor = Lockstep(devices)
     t_start = time.perf_counter()
+    t_summary = None
     done_trials = 0
     for b in sorted(todo):
         # a finished bucket's programs are not needed again: past half the process's
@@ -269,7 +279,13 @@ def run_batch(
                     rows[i] = summary_row(name, path, "failed", trial, None, error=msg, bucket=b)
                 finished.append(outcomes[i])
             done_trials += len(part)
-            write_summary(summary_path, [r for r in rows if r is not None])
+            # the summary of every trial so far, rewritten whole: after the first chunk,
+            # then at most every SUMMARY_EVERY_S (each rewrite costs ~10 us a row, and
+            # after every one of 1,000 trials that adds up to seconds)
+            now = time.perf_counter()
+            if t_summary is None or now - t_summary >= SUMMARY_EVERY_S:
+                write_summary(summary_path, [r for r in rows if r is not None])
+                t_summary = now
             rate = done_trials / max(time.perf_counter() - t_start, 1e-9)
             bar.set_postfix_str(f"bucket {b}, {rate:.2f} analysed/s")
             bar.update(len(part))

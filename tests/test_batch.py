@@ -269,6 +269,33 @@ def test_compiled_programs_are_released_between_buckets(trial_dir, batch_run, tm
                      json.loads((out / f"{r['name']}.json").read_text()))
 
 
+def test_summary_is_written_after_the_first_chunk_then_every_few_seconds(trial_dir, tmp_path, monkeypatch):
+    """summary.csv is rewritten whole; after every one of many trials that is quadratic work.
+    The analysis is replaced by a stand-in Result, so only run_batch's bookkeeping runs."""
+    import contactjax.batch as batch_mod
+    from contactjax.results import Result
+
+    def fake_job(trial, cfg, hmm):
+        n = trial.t.shape[0]
+        return lambda: Result(name=trial.name, states=np.ones(n, int), properties={}, uncertainties={})
+
+    written = []
+    real_write = batch_mod.write_summary
+    monkeypatch.setattr(batch_mod, "_job", fake_job)
+    monkeypatch.setattr(batch_mod, "write_summary", lambda path, rows: (written.append(len(rows)), real_write(path, rows)))
+    trials = [trial_dir / f"sim_00{i}.npz" for i in range(3)]
+    for every, want in ((1e9, [1, 3]), (0.0, [1, 2, 3, 3])):
+        written.clear()
+        monkeypatch.setattr(batch_mod, "SUMMARY_EVERY_S", every)
+        out = tmp_path / f"every_{every:g}"
+        outcomes = run_batch(trials, out, progress=False)
+        assert [o.status for o in outcomes] == ["ok"] * 3
+        assert written == want, (every, written)
+        rows = list(csv.DictReader((out / "summary.csv").open()))
+        assert [r["name"] for r in rows] == ["sim_000", "sim_001", "sim_002"]
+        assert sorted(p.name for p in out.glob("*.json")) == ["sim_000.json", "sim_001.json", "sim_002.json"]
+
+
 def test_valid_result_checks_length_and_labels(tmp_path):
     p = tmp_path / "r.json"
     p.write_text(json.dumps({"states": [1, 2, 2], "properties": {}}))
