@@ -20,6 +20,7 @@ import time
 import jax
 
 import contactjax  # noqa: F401
+from contactjax import AnalysisConfig
 from contactjax.evaluate import evaluate, format_table
 from contactjax.simulate import simulate_many
 
@@ -29,13 +30,16 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=20)
     ap.add_argument("--noise", default="medium", choices=["low", "medium", "high"])
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--stride", type=float, default=0.0,
+                    help="time (s) between window centres (AnalysisConfig.stride_s; 0: every sample)")
     ap.add_argument("--json", default=None, help="write per-trial scores and the summary here")
     args = ap.parse_args()
-    print(f"contactjax accuracy benchmark: {args.n} trials, {args.noise} noise, seed {args.seed}; "
+    print(f"contactjax accuracy benchmark: {args.n} trials, {args.noise} noise, seed {args.seed}, "
+          f"window stride {args.stride:g} s; "
           f"{platform.platform()}, jax {jax.__version__} {jax.devices()}")
     t0 = time.perf_counter()
     trials = simulate_many(args.n, args.seed, noise=args.noise)
-    scores, results, summary = evaluate(trials)
+    scores, results, summary = evaluate(trials, AnalysisConfig(stride_s=args.stride))
     summary["seconds"] = time.perf_counter() - t0
     print(format_table(scores, summary))
     print(f"total {summary['seconds']:.0f} s (includes JIT compilation for each new length bucket)")

@@ -147,6 +147,12 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=None, help="lock-step chunk (default: run_batch's, 1 on the CPU)")
     ap.add_argument("--grow-method", default="lm", choices=["lm", "newton"],
                     help="AnalysisConfig.grow_method of every analysis (batch and baseline)")
+    ap.add_argument("--stride", type=float, default=0.0,
+                    help="AnalysisConfig.stride_s of every analysis: time (s) between window centres "
+                    "(0: a window on every analysis sample)")
+    ap.add_argument("--baseline-stride", type=float, default=None,
+                    help="stride_s of the plain analyze() loop baseline (default: --stride), e.g. "
+                    "--stride 0.08 --baseline-stride 0 times a stride against every-sample windows")
     ap.add_argument("--kernels", type=int, default=0,
                     help="also time each pipeline kernel over this many trials (analyze() loop, "
                     "after a pass that compiles them; 0 = skip)")
@@ -162,9 +168,11 @@ def main(argv=None) -> int:
         "machine": f"{platform.machine()} {os.cpu_count()} cpus, {platform.system()}",
         "jax": jax.__version__, "backend": jax.default_backend(), "devices": len(devices),
         "trial": f"{args.duration:g} s at {args.rate:g} Hz", "chunk": args.chunk or default_chunk(devices),
-        "grow_method": args.grow_method,
+        "grow_method": args.grow_method, "stride_s": args.stride,
+        "baseline_stride_s": args.stride if args.baseline_stride is None else args.baseline_stride,
     }
-    cfg = AnalysisConfig(grow_method=args.grow_method)
+    cfg = AnalysisConfig(grow_method=args.grow_method, stride_s=args.stride)
+    base_cfg = AnalysisConfig(grow_method=args.grow_method, stride_s=info["baseline_stride_s"])
     print("# bench_batch:", json.dumps(info))
     report: dict = {"info": info, "rows": []}
     with tempfile.TemporaryDirectory(prefix="bench_batch_") as tmp:
@@ -187,10 +195,10 @@ def main(argv=None) -> int:
             print(f"compile (first minus second run of the warm-up trials): {compile_s:.1f} s")
             # baseline: analyze() one trial after another (its programs compiled first)
             nb = min(args.baseline, n_max)
-            analyze(trials[0], cfg)
+            analyze(trials[0], base_cfg)
             t0 = time.perf_counter()
             for tr in trials[:nb]:
-                analyze(tr, cfg)
+                analyze(tr, base_cfg)
             base_per_trial = (time.perf_counter() - t0) / nb
             report["baseline_s_per_trial"] = base_per_trial
             if args.kernels:
@@ -220,7 +228,8 @@ def main(argv=None) -> int:
 
     print()
     if report["rows"]:
-        print(f"plain analyze() loop baseline: {report['baseline_s_per_trial']:.2f} s/trial; "
+        print(f"plain analyze() loop baseline (stride_s {info['baseline_stride_s']:g} s): "
+              f"{report['baseline_s_per_trial']:.2f} s/trial; "
               f"compile {report['compile_s']:.1f} s (apart)")
         print(f"| trials | wall (s) | trials/s | s/trial | vs analyze() loop | cores used (CPU s / wall s, of {os.cpu_count()}) |")
         print("|---:|---:|---:|---:|---:|---:|")

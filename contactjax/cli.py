@@ -93,7 +93,7 @@ def cmd_analyze(args) -> int:
         return 2
     out = Path(args.out)
     try:
-        cfg = AnalysisConfig(preset=args.preset, window_s=args.window)
+        cfg = AnalysisConfig(preset=args.preset, window_s=args.window, stride_s=args.stride)
         out.mkdir(parents=True, exist_ok=True)
     except (ValueError, OSError) as e:
         _error(f"error: {e}" if isinstance(e, ValueError) else f"error: --out {out}: {e.strerror or e}")
@@ -305,7 +305,12 @@ def cmd_batch(args) -> int:
     from .readers import load_from_args
     from .segment import AnalysisConfig
 
-    cfg = AnalysisConfig(preset=args.preset, window_s=args.window, grow_method=getattr(args, "grow_method", "lm"))
+    try:
+        cfg = AnalysisConfig(preset=args.preset, window_s=args.window, grow_method=getattr(args, "grow_method", "lm"),
+                             stride_s=args.stride)
+    except ValueError as e:  # AnalysisError names the setting
+        _error(f"error: {e}")
+        return 2
     hmm = None
     if getattr(args, "hmm", None):
         from .hmm_model import load_hmm
@@ -386,6 +391,9 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--out", required=True, help="output folder for result JSON files")
     a.add_argument("--preset", default="flexible", choices=["flexible", "rigid"])
     a.add_argument("--window", type=float, default=0.5, help="window length (s)")
+    a.add_argument("--stride", type=float, default=0.0,
+                   help="time (s) between the centres of neighbouring window fits (0: a window on every "
+                   "analysis sample; k samples: ~1/k of the window fits' cost; AnalysisConfig.stride_s)")
     a.add_argument("--hmm", default=None, help="decode the final passes with this tuned HMM (JSON from `contactjax tune`)")
     a.add_argument(
         "--task", default=None,
@@ -409,6 +417,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", required=True, help="output folder for result JSON files and summary.csv")
     b.add_argument("--preset", default="flexible", choices=["flexible", "rigid"])
     b.add_argument("--window", type=float, default=0.5, help="window length (s)")
+    b.add_argument("--stride", type=float, default=0.0,
+                   help="time (s) between the centres of neighbouring window fits (0: a window on every "
+                   "analysis sample; k samples: ~1/k of the window fits' cost; AnalysisConfig.stride_s)")
     b.add_argument("--grow-method", default="lm", choices=["lm", "newton"],
                    help="refit of pass 1's plane hypotheses: 'newton' is ~5x faster there, converged, and "
                    "can pick a different plane on a near tie (AnalysisConfig.grow_method)")

@@ -131,13 +131,37 @@ class Windows(eqx.Module):
     mask: Bool[Array, "W M"]
 
 
-def make_windows(poses: Poses, window_s: float) -> Windows:
-    """Windows of ``window_s`` seconds centred on every analysis sample."""
+def make_windows(poses: Poses, window_s: float, step: int = 1) -> Windows:
+    """Windows of ``window_s`` seconds centred on every ``step``-th analysis sample
+    (samples ``0, step, 2 step, ...``; ``step=1``: every sample)."""
     half = max(2, int(round(0.5 * window_s * poses.rate)))
     idx, mask = window_indices(poses.t.shape[0], half)
+    if step != 1:
+        idx, mask = idx[::step], mask[::step]
     if poses.valid is not None:
         mask = mask & poses.valid[idx]
     return Windows(p=jnp.asarray(poses.p[idx]), rot=jnp.asarray(poses.rot[idx]), mask=jnp.asarray(mask))
+
+
+def window_step(stride_s: float, dt: float) -> int:
+    """Analysis samples between window centres for a stride of ``stride_s`` seconds at the
+    analysis step ``dt`` (s): ``round(stride_s / dt)``, at least 1; ``stride_s = 0``: 1."""
+    return max(1, int(round(stride_s / dt))) if stride_s > 0 else 1
+
+
+def nearest_window(n: int, step: int, n_windows: int) -> np.ndarray:
+    """Index (n,) of the window whose centre (samples ``0, step, 2 step, ...``) is nearest each
+    of ``n`` samples (half-way ties to the even index, as ``np.rint``)."""
+    return np.clip(np.rint(np.arange(n) / max(step, 1)).astype(int), 0, n_windows - 1)
+
+
+def hold_nearest(values, step: int, n: int) -> np.ndarray:
+    """Per-sample values (n, ...) from per-window values (windows every ``step`` samples):
+    each sample takes its nearest window's (:func:`nearest_window`)."""
+    values = np.asarray(values)
+    if values.shape[0] == n:
+        return values
+    return values[nearest_window(n, step, values.shape[0])]
 
 
 class WindowFit(eqx.Module):

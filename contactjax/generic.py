@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import hmm, task
-from .estimate import Poses, bucket_size, make_windows, pad_poses, prepare_poses
+from .estimate import Poses, bucket_size, hold_nearest, make_windows, pad_poses, prepare_poses, window_step
 from .io import Trial
 from .lm import levenberg_marquardt
 from .results import Result
@@ -447,8 +447,7 @@ def _hold(values: np.ndarray, centres: np.ndarray, n: int) -> np.ndarray:
     """Per-sample values from window-centre values: each sample takes its nearest centre's."""
     if centres.shape[0] == n:
         return values
-    nearest = np.clip(np.rint(np.arange(n) / max(centres[1] - centres[0], 1)).astype(int), 0, centres.shape[0] - 1)
-    return values[nearest]
+    return hold_nearest(values, int(centres[1] - centres[0]), n)
 
 
 # --------------------------------------------------------------------------- pipeline
@@ -494,7 +493,7 @@ def analyze_task(trial: Trial, spec: TaskSpec) -> Result:
     Np = poses.t.shape[0]
     valid = poses.valid
     win = make_windows(poses, a.window_s)
-    stride = max(1, int(round(a.stride_s / dt))) if a.stride_s > 0 else 1
+    stride = window_step(a.stride_s, dt)
     centres = np.arange(0, Np, stride)
     eng = _Engine(spec, poses, N)
     K = spec.n_states

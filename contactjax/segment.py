@@ -31,11 +31,14 @@ from .estimate import (
     fit_hole_windows,
     hole_centre,
     bucket_size,
+    hold_nearest,
     make_windows,
+    nearest_window,
     pad_poses,
     prepare_poses,
     sliding_min,
     wall_circle_jacobian,
+    window_step,
 )
 from .geometry import dot3, normal_from_angles, safe_sqrt, tangent_basis
 from .hypotheses import GROW_METHODS, grow_face_hypotheses
@@ -61,6 +64,12 @@ class AnalysisConfig:
     - `rh_ratio`: prior peg/hole radius ratio used before the hole is estimated.
     - `pool_margin_s`: samples this close (s) to a segment's ends are left out of the pooled fits.
     - `lm_iterations`: Levenberg–Marquardt budget of one window fit.
+    - `stride_s`: time (s) between the centres of neighbouring windows of the moving-window
+      fits, as ``round(stride_s / dt)`` analysis samples (0: a window centred on every
+      sample). With a stride of k > 1 samples only every k-th sample's window is fitted,
+      at about 1/k of the window fits' cost, and each sample takes its nearest window's
+      fit (the per-sample window diagnostics come in runs of about k equal values), as
+      the task files' ``stride_s`` does for the generic engine. At most half a window.
     - `grow_method`: how pass 1's plane hypotheses are refitted as they grow over the
       trial: ``"lm"`` (Levenberg–Marquardt on plane, R and L, 30 iterations a round) or
       ``"newton"`` (exact-Newton steps on the normal with d, R and L solved exactly,
@@ -79,6 +88,7 @@ class AnalysisConfig:
     rh_ratio: float = 0.97
     lm_iterations: int = 30
     grow_method: str = "lm"
+    stride_s: float = 0.0
 
     def __post_init__(self):
         _check_config(self)
@@ -108,7 +118,7 @@ def _check_config(cfg) -> None:
             bad(key, "is not a number")
         if not (np.isfinite(v) and v > 0):
             bad(key, "must be a positive finite number")
-    for key in ("min_duration", "pool_margin_s"):
+    for key in ("min_duration", "pool_margin_s", "stride_s"):
         v = getattr(cfg, key)
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (np.isfinite(v) and v >= 0):
             bad(key, "must be a finite number >= 0")
@@ -703,16 +713,29 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
             f"({N} analysis samples), one {2 * half * dt:.3g} s window needs {2 * half + 1} "
             f"samples (window_s = {cfg.window_s:g} s, at least {MIN_WINDOW_SAMPLES} samples)"
         )
-    win = make_windows(poses, window_s)
+    step = window_step(cfg.stride_s, dt)
+    if step > half:
+        raise AnalysisError(
+            f"{trial.source or trial.name}: AnalysisConfig: key 'stride_s': {cfg.stride_s:g} s is "
+            f"{step} samples between window centres, more than half a window ({half} samples of "
+            f"{2 * half + 1} at this trial's {1 / dt:.4g} Hz analysis rate)"
+        )
+    win = make_windows(poses, window_s, step)
+
+    def per_sample(x):
+        """A per-window array as one value per (padded) analysis sample: its nearest window's."""
+        return hold_nearest(x, step, valid.shape[0])
+
     timings = {}
 
     # ---- pass 1: face vs other. Free plane/R/L in every window; the best windows
     # are grown into whole-trial plane hypotheses; the winner's signed face gap
     # feeds a two-state HMM.
     fit1, normals = fit_face_windows(win, max_iter=cfg.lm_iterations)
-    rms1 = np.asarray(fit1.rms)
-    cond1 = np.asarray(fit1.cond)
-    th1 = np.asarray(fit1.theta)
+    rms1 = per_sample(fit1.rms)
+    cond1 = per_sample(fit1.cond)
+    th1 = per_sample(fit1.theta)
+    normals = per_sample(normals)
     plausible = valid & (
         (th1[:, 3] > 5e-4) & (th1[:, 3] < 0.05) & (th1[:, 4] > 5e-3) & (th1[:, 4] < 1.0)
         & np.isfinite(rms1) & (rms1 > 0)
@@ -720,7 +743,8 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
     if plausible.sum() < 1:
         return _no_contact_result(trial, poses, "no window fits a face contact", cfg, t0)
     sigma0 = float(np.quantile(rms1[plausible], 0.1))
-    ranked = _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, grow_method=cfg.grow_method)
+    ranked = _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, grow_method=cfg.grow_method,
+                                    step=step)
     li1 = task.safe_log([0.6, 0.4])
     p_leave = min(0.5, dt / cfg.mean_duration)
     lt1 = task.safe_log([[1 - p_leave, p_leave], [p_leave, 1 - p_leave]])
@@ -757,7 +781,7 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
     P_, R_ = jnp.asarray(poses.p), jnp.asarray(poses.rot)
     f3, f4 = fit_hole_windows(win, geom, rh_ratio=cfg.rh_ratio, max_iter=cfg.lm_iterations)
     R = float(geom.R)
-    rms3, cond3, th3 = np.asarray(f3.rms), np.asarray(f3.cond), np.asarray(f3.theta)
+    rms3, cond3, th3 = per_sample(f3.rms), per_sample(f3.cond), per_sample(f3.theta)
     ok3 = (cond3 < cfg.cond_max) & np.isfinite(rms3) & (th3[:, 2] > 0.999 * R) & (th3[:, 2] < R / 0.85)
     z3 = np.where(ok3, np.log(np.maximum(rms3, 1e-12) / sigma), np.inf)
     e3 = sliding_min(z3, half)
@@ -825,7 +849,7 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
         "tilt": tl[:N],
         "window_rms_face": rms1[:N],
         "window_rms_wall": rms3[:N],
-        "window_rms_inserted": np.asarray(f4.rms)[:N],
+        "window_rms_inserted": per_sample(f4.rms)[:N],
         "window_cond_face": cond1[:N],
         "window_cond_wall": cond3[:N],
         "noise_scale": sigma,
@@ -920,7 +944,7 @@ def _window_dR(n, L, p, rot, mask):
 _normals_from_angles = batchable(jax.vmap(normal_from_angles))
 
 
-def _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, n_hyp=24, grow_method="lm"):
+def _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, n_hyp=24, grow_method="lm", step=1):
     """Grow the best-fitting windows into whole-trial plane hypotheses and rank them.
 
     Score = samples on the plane (within 3 sigma) minus twice the samples below it
@@ -946,7 +970,8 @@ def _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, n_hyp=24, gr
     n0 = np.repeat(np.asarray(normals)[idx_w], len(HYP_LENGTHS), axis=0)
     idx = np.repeat(idx_w, len(HYP_LENGTHS))
     Ls = np.tile(np.asarray(HYP_LENGTHS), len(idx_w))
-    hyp = np.asarray(_window_dR(n0, Ls, win.p[idx], win.rot[idx], win.mask[idx]))
+    wi = nearest_window(poses.p.shape[0], step, win.p.shape[0])[idx]  # where each chosen fit came from
+    hyp = np.asarray(_window_dR(n0, Ls, win.p[wi], win.rot[wi], win.mask[wi]))
     valid = poses.valid if poses.valid is not None else np.ones(poses.p.shape[0], bool)
     thg, g = grow_face_hypotheses(
         hyp, n0, poses.p, poses.rot, valid, sigma0, method=grow_method

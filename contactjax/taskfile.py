@@ -205,7 +205,7 @@ class TaskSpec:
             window_s=a.window_s, max_rate=a.max_rate, cond_max=a.cond_max, preset=self.preset,
             mean_duration=float(md[0]), min_duration=a.min_duration, pool_margin_s=a.pool_margin_s,
             max_passes=a.passes, rh_ratio=a.rh_ratio, lm_iterations=a.lm_iterations,
-            grow_method=a.grow_method,
+            grow_method=a.grow_method, stride_s=a.stride_s,
         )
 
 
@@ -572,8 +572,6 @@ def parse_task(doc: dict, src: str = "<task>", base_dir: Path | None = None) -> 
             raise TaskFileError(_msg(src, "task.engine", f"the peg_in_hole engine runs exactly the states with models {list(PEG_IN_HOLE_MODELS)}, got {list(refs)}; use engine = 'generic'"))
         if matrix is not None or initial is not None:
             raise TaskFileError(_msg(src, "hmm.matrix" if matrix is not None else "hmm.initial", "the peg_in_hole engine builds its HMM from preset and mean_duration; use engine = 'generic' for an explicit matrix"))
-        if settings.stride_s != 0:
-            raise TaskFileError(_msg(src, "analysis.stride_s", "the peg_in_hole engine centres a window on every analysis sample (stride_s = 0)"))
         if not np.allclose(mean_duration, mean_duration[0]):
             raise TaskFileError(_msg(src, "hmm.mean_duration", "the peg_in_hole engine takes one mean duration for all states"))
         if likely_share != 0.7:

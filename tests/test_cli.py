@@ -143,6 +143,18 @@ def test_analyze_preset_rigid(sim_dir, tmp_path):
     assert d["config"]["preset"] == "rigid"
 
 
+@pytest.mark.parametrize("command", ["analyze", "batch"])
+@pytest.mark.parametrize("flag, value, key", [("--stride", "-0.1", "stride_s"), ("--window", "-1", "window_s")])
+def test_impossible_setting_exits_2_naming_the_key(command, flag, value, key, tmp_path, capsys):
+    """No traceback: the message names the AnalysisConfig key; nothing is analysed or written."""
+    out = tmp_path / "res"
+    rc = cli.main([command, str(tmp_path / "none.npz"), "--out", str(out), flag, value])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert f"key '{key}'" in err and "Traceback" not in err, err
+    assert not out.exists() or not any(out.iterdir())
+
+
 def test_analyze_corrupt_file_exits_2_naming_it(corrupt, tmp_path, capsys):
     out = tmp_path / "res"
     rc = cli.main(["analyze", str(corrupt), "--out", str(out)])

@@ -16,6 +16,7 @@ import functools
 import json
 import math
 import os
+import re
 
 import numpy as np
 import pytest
@@ -279,6 +280,44 @@ def test_trial_shorter_than_one_window_raises_naming_it(source):
     with pytest.raises(AnalysisError) as exc:
         analyze(trial, AnalysisConfig())
     assert (source or "tiny_trial") in str(exc.value)
+
+
+def test_stride_of_two_samples_fits_every_other_window_and_keeps_accuracy():
+    """``stride_s`` of two analysis samples (0.04 s at the 50 Hz analysis rate) against the
+    simulator's truth (same bounds as the default run), and its per-sample window diagnostics
+    against the default run's: each sample carries the face fit of the window centred on the
+    nearest even sample."""
+    trial, res1 = _likely(0)
+    res2 = analyze(trial, AnalysisConfig(stride_s=0.04))
+    msg = _summary(trial, res2)
+    assert res2.config["stride_s"] == 0.04 and res1.config["stride_s"] == 0.0
+    assert frame_accuracy(trial.state, res2.states) >= 0.95, msg
+    assert _is_subsequence([1, 2, 3, 4], _run_sequence(res2.states)), msg
+    errs = property_errors(res2.properties, trial.truth)
+    assert errs["peg_length_rel"] <= 0.05, msg
+    assert errs["hole_axis_deg"] <= 1.5, msg
+    assert errs["hole_center_m"] <= 2e-3, msg
+    f1, f2 = (np.asarray(r.diagnostics["window_rms_face"]) for r in (res1, res2))
+    n = f1.shape[0]
+    # the nearest even sample, half-way ties to the even window index (np.rint): 0 0 2 4 4 4 6 8 ...
+    nearest = np.minimum(2 * np.rint(np.arange(n) / 2).astype(int), (n - 1) // 2 * 2)
+    assert list(nearest[:8]) == [0, 0, 2, 4, 4, 4, 6, 8]
+    # the face fits do not depend on pass 1's outcome: each window is fitted from the same data
+    np.testing.assert_allclose(f2, f1[nearest], rtol=1e-9, atol=0)
+    assert not np.allclose(f2[1::2], f1[1::2], rtol=1e-9, atol=0)
+
+
+@pytest.mark.parametrize("stride", [-0.02, float("nan"), True, 0.4])
+def test_bad_stride_raises_naming_it(stride):
+    """Not a finite number >= 0 (AnalysisConfig), or more than half a window for this trial
+    (analyze: 0.4 s is 20 samples at the 50 Hz analysis rate, a 0.5 s window about 25)."""
+    trial = _simulate(0)
+    with pytest.raises(AnalysisError, match="stride_s") as exc:
+        analyze(trial, AnalysisConfig(stride_s=stride))
+    if stride == 0.4:
+        assert re.search(r"20 samples between window centres, more than half a window \(1[23] samples of 2[57]",
+                         str(exc.value)), str(exc.value)
+        assert trial.name in str(exc.value)
 
 
 # --------------------------------------------------------------------------- heavier sweeps

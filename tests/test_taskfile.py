@@ -77,6 +77,15 @@ def test_builtin_file_reproduces_defaults():
         np.testing.assert_array_equal(spec.transition_matrix(dt), task.transition_matrix("flexible", dt, 2.0))
 
 
+def test_builtin_engine_takes_the_stride(tmp_path):
+    """``analysis.stride_s`` reaches the built-in engine's AnalysisConfig (it used to be refused)."""
+    doc = _doc()
+    doc["analysis"]["stride_s"] = 0.04
+    spec = load_task(_write(tmp_path, doc))
+    assert spec.engine == "peg_in_hole"
+    assert spec.analysis_config() == AnalysisConfig(stride_s=0.04)
+
+
 @pytest.mark.parametrize("preset", ["rigid", "flexible"])
 @pytest.mark.parametrize("mean_duration", [0.7, 3.0])
 def test_builtin_presets_match_task_module(tmp_path, preset, mean_duration):
@@ -170,7 +179,7 @@ BAD = [
     ("built-in engine with other states", _set(["states", 3, "model"], "builtin:face"), "task.engine", "peg_in_hole engine runs exactly"),
     ("built-in engine with per-state durations", _set(["hmm", "mean_duration"], [1.0, 2.0, 2.0, 2.0]), "hmm.mean_duration", "one mean duration"),
     ("built-in engine with another share", _set(["hmm", "likely_share"], 0.5), "hmm.likely_share", "uses 0.7"),
-    ("built-in engine with a stride", _set(["analysis", "stride_s"], 0.1), "analysis.stride_s", "every analysis sample"),
+    ("negative stride", _set(["analysis", "stride_s"], -0.1), "analysis.stride_s", ">= 0"),
     ("unknown grow method", _set(["analysis", "grow_method"], "bfgs"), "analysis.grow_method", "'bfgs' is not one of"),
 ]
 
