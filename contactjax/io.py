@@ -514,7 +514,7 @@ def dumps_indent1(obj: Any) -> str:
     lists of numbers.
 
     With ``indent`` set, the standard library encodes in pure Python, one call per
-    element: writing a result file with its per-sample diagnostics took ~40 ms a trial.
+    element: ~20 ms for a 60 s result file with its per-sample diagnostics.
     Here a list of plain numbers (``int``, ``float``, ``bool``, ``None``) goes through
     the C encoder in one call and is laid out one element a line as ``indent=1`` does;
     dicts with string keys are laid out here; anything else (numpy values, non-string

@@ -189,8 +189,13 @@ def test_per_pass_segmentations_have_the_trial_length():
 @pytest.mark.parametrize("seed", LIKELY_SEEDS)
 def test_accuracy_on_the_likely_sequence(seed):
     trial, res = _likely(seed)
-    msg = _summary(trial, res)
     assert trial.truth["sequence"] == [1, 2, 3, 4, 1]
+    _assert_likely_sequence_recovered(trial, res)
+
+
+def _assert_likely_sequence_recovered(trial, res):
+    """The default run's bounds against the simulator's truth (likely sequence 1 2 3 4 1)."""
+    msg = _summary(trial, res)
     assert frame_accuracy(trial.state, res.states) >= 0.95, msg
     assert _is_subsequence([1, 2, 3, 4], _run_sequence(res.states)), msg
     errs = property_errors(res.properties, trial.truth)
@@ -289,14 +294,8 @@ def test_stride_of_two_samples_fits_every_other_window_and_keeps_accuracy():
     nearest even sample."""
     trial, res1 = _likely(0)
     res2 = analyze(trial, AnalysisConfig(stride_s=0.04))
-    msg = _summary(trial, res2)
     assert res2.config["stride_s"] == 0.04 and res1.config["stride_s"] == 0.0
-    assert frame_accuracy(trial.state, res2.states) >= 0.95, msg
-    assert _is_subsequence([1, 2, 3, 4], _run_sequence(res2.states)), msg
-    errs = property_errors(res2.properties, trial.truth)
-    assert errs["peg_length_rel"] <= 0.05, msg
-    assert errs["hole_axis_deg"] <= 1.5, msg
-    assert errs["hole_center_m"] <= 2e-3, msg
+    _assert_likely_sequence_recovered(trial, res2)
     f1, f2 = (np.asarray(r.diagnostics["window_rms_face"]) for r in (res1, res2))
     n = f1.shape[0]
     # the nearest even sample, half-way ties to the even window index (np.rint): 0 0 2 4 4 4 6 8 ...
