@@ -169,6 +169,10 @@ def write_summary(path: Path, rows: Sequence[dict]) -> None:
     _atomic_write(Path(path), lambda fh: fh.write(text), "w")
 
 
+#: loaded trials kept in memory between discovery and analysis, in bytes of their arrays;
+#: the others are loaded again when their chunk runs (so a batch's memory stays bounded)
+KEEP_LOADED_BYTES = 1 << 30
+
 #: seconds between rewrites of ``summary.csv`` while a batch runs (it is also written
 #: after the first chunk and at the end)
 SUMMARY_EVERY_S = 5.0
@@ -200,7 +204,9 @@ def run_batch(
     - `resume`: skip trials whose result file exists and is valid (same sample count).
     - `chunk`: trials analysed together in lock step (at most; a bucket's last chunk is
       smaller). Default :func:`default_chunk`: 1 on the CPU, 16 on accelerators.
-    - `loader`: ``path -> Trial`` (default :func:`~contactjax.io.load_trial`).
+    - `loader`: ``path -> Trial`` (default :func:`~contactjax.io.load_trial`). Every trial is
+      loaded once to find its length bucket; past ``KEEP_LOADED_BYTES`` (1 GiB) of loaded
+      arrays the rest are let go and loaded again when their chunk runs.
     - `diagnostics`: keep per-sample diagnostics in the result files.
     - `summary_name`: file name of the summary in ``out_dir`` (one per process in multi-host runs).
       It is written after the first chunk, then at most every ``SUMMARY_EVERY_S`` seconds
@@ -230,6 +236,7 @@ def run_batch(
     todo: dict[int, list[tuple[int, Path, Trial]]] = {}
 
     bar = _progress_bar(len(paths), progress)
+    kept_bytes = 0
     for i, path in enumerate(paths):
         name = path.stem
         try:
@@ -248,6 +255,14 @@ def run_batch(
                 bar.update(1)
                 continue
         b = bucket_size(analysis_length(trial, cfg.max_rate))
+        # keep loaded trials while they fit in KEEP_LOADED_BYTES; beyond, drop each after
+        # reading its length and load it again when its chunk runs, so a batch of thousands
+        # of long trials does not hold them all in memory at once
+        size = trial_nbytes(trial)
+        if kept_bytes + size <= KEEP_LOADED_BYTES:
+            kept_bytes += size
+        else:
+            trial = None
         todo.setdefault(b, []).append((i, path, trial))
 
     executor = Lockstep(devices)
@@ -260,7 +275,13 @@ def run_batch(
         release_compiled_programs()
         items = todo[b]
         for c0 in range(0, len(items), chunk):
-            part = items[c0 : c0 + chunk]
+            part, failed = _reload(items[c0 : c0 + chunk], loader)
+            for i, path, err in failed:  # changed or removed since it was first read
+                outcomes[i] = TrialOutcome(path.stem, str(path), "failed", err)
+                rows[i] = summary_row(path.stem, path, "failed", None, None, error=err, bucket=b)
+            bar.update(len(failed))
+            if not part:
+                continue
             t0 = time.perf_counter()
             jobs = [_job(trial, cfg, hmm) for _, _, trial in part]
             res_list = executor.run(jobs)
@@ -294,6 +315,26 @@ def run_batch(
     bar.close()
     write_summary(summary_path, [r for r in rows if r is not None])
     return [o for o in outcomes if o is not None]
+
+
+def trial_nbytes(trial: Trial) -> int:
+    """Bytes of a trial's arrays (time stamps, pose, labels)."""
+    return sum(a.nbytes for a in (trial.t, trial.position, trial.quaternion, trial.state) if a is not None)
+
+
+def _reload(part, loader):
+    """``part`` with every dropped trial (``None``) loaded again; **returns** ``(part, failed)``,
+    ``failed`` as ``(index, path, error text)`` for those that no longer load."""
+    ready, failed = [], []
+    for i, path, trial in part:
+        if trial is None:
+            try:
+                trial = loader(path)
+            except (TrialError, OSError, ValueError) as e:
+                failed.append((i, path, f"{e} (when loaded again for its analysis)"))
+                continue
+        ready.append((i, path, trial))
+    return ready, failed
 
 
 def default_chunk(devices: Sequence[Any] | None = None) -> int:

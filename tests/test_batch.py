@@ -296,6 +296,53 @@ def test_summary_is_written_after_the_first_chunk_then_every_few_seconds(trial_d
         assert sorted(p.name for p in out.glob("*.json")) == ["sim_000.json", "sim_001.json", "sim_002.json"]
 
 
+def test_trials_past_the_memory_cap_are_loaded_again_for_their_analysis(trial_dir, tmp_path, monkeypatch):
+    """With KEEP_LOADED_BYTES = 0 every trial is let go after discovery and loaded again when
+    its chunk runs: each is loaded twice, each analysis sees its own trial, and a file that
+    breaks in between is reported as failed while the others finish."""
+    import contactjax.batch as batch_mod
+    from contactjax.results import Result
+
+    seen = []
+
+    def fake_job(trial, cfg, hmm):
+        seen.append(trial.name)
+        # the stand-in result carries the trial's own labels: the summary's accuracy is 1
+        return lambda: Result(name=trial.name, states=trial.state, properties={}, uncertainties={})
+
+    trials = tmp_path / "trials"
+    trials.mkdir()
+    for name in ("sim_000", "sim_001", "sim_002"):
+        shutil.copy(trial_dir / f"{name}.npz", trials / f"{name}.npz")
+    loads = []
+
+    def loader(path):
+        loads.append(path.stem)
+        if path.stem == "sim_001" and loads.count("sim_001") == 2:
+            path.write_bytes(b"PK\x03\x04 truncated")  # broken after discovery
+        return load_trial(path)
+
+    monkeypatch.setattr(batch_mod, "_job", fake_job)
+    monkeypatch.setattr(batch_mod, "KEEP_LOADED_BYTES", 0)
+    outcomes = run_batch([trials], tmp_path / "out", progress=False, loader=loader)
+    status = {o.name: o.status for o in outcomes}
+    assert status == {"sim_000": "ok", "sim_001": "failed", "sim_002": "ok"}
+    assert "when loaded again" in [o for o in outcomes if o.name == "sim_001"][0].error
+    assert sorted(loads) == ["sim_000", "sim_000", "sim_001", "sim_001", "sim_002", "sim_002"]
+    assert sorted(seen) == ["sim_000", "sim_002"]
+    rows = {r["name"]: r for r in csv.DictReader((tmp_path / "out" / "summary.csv").open())}
+    assert rows["sim_001"]["status"] == "failed"
+    for name in ("sim_000", "sim_002"):
+        assert float(rows[name]["frame_accuracy"]) == 1.0
+        assert int(rows[name]["samples"]) == load_trial(trial_dir / f"{name}.npz").n_samples
+    # under the cap (the default, 1 GiB) each trial is loaded once
+    loads.clear()
+    monkeypatch.setattr(batch_mod, "KEEP_LOADED_BYTES", 1 << 30)
+    run_batch([trial_dir / "sim_000.npz", trial_dir / "sim_002.npz"], tmp_path / "out2", progress=False,
+              loader=loader)
+    assert sorted(loads) == ["sim_000", "sim_002"]
+
+
 def test_valid_result_checks_length_and_labels(tmp_path):
     p = tmp_path / "r.json"
     p.write_text(json.dumps({"states": [1, 2, 2], "properties": {}}))
