@@ -169,6 +169,9 @@ def write_summary(path: Path, rows: Sequence[dict]) -> None:
     _atomic_write(Path(path), lambda fh: fh.write(text), "w")
 
 
+#: what a loader raises for a file it cannot read (the trial is reported as failed)
+_LOAD_ERRORS = (TrialError, OSError, ValueError)
+
 #: loaded trials kept in memory between discovery and analysis, in bytes of their arrays;
 #: the others are loaded again when their chunk runs (so a batch's memory stays bounded)
 KEEP_LOADED_BYTES = 1 << 30
@@ -241,7 +244,7 @@ def run_batch(
         name = path.stem
         try:
             trial = loader(path)
-        except (TrialError, OSError, ValueError) as e:
+        except _LOAD_ERRORS as e:
             outcomes[i] = TrialOutcome(name, str(path), "failed", str(e))
             rows[i] = summary_row(name, path, "failed", None, None, error=str(e))
             bar.update(1)
@@ -330,7 +333,7 @@ def _reload(part, loader):
         if trial is None:
             try:
                 trial = loader(path)
-            except (TrialError, OSError, ValueError) as e:
+            except _LOAD_ERRORS as e:
                 failed.append((i, path, f"{e} (when loaded again for its analysis)"))
                 continue
         ready.append((i, path, trial))

@@ -359,6 +359,10 @@ def cmd_batch(args) -> int:
     return 2 if failed else 0
 
 
+_STRIDE_HELP = ("time (s) between the centres of neighbouring window fits (0: a window on every analysis "
+                "sample; k samples: ~1/k of the window fits' cost; AnalysisConfig.stride_s)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .readers import add_input_options
 
@@ -392,8 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--preset", default="flexible", choices=["flexible", "rigid"])
     a.add_argument("--window", type=float, default=0.5, help="window length (s)")
     a.add_argument("--stride", type=float, default=0.0,
-                   help="time (s) between the centres of neighbouring window fits (0: a window on every "
-                   "analysis sample; k samples: ~1/k of the window fits' cost; AnalysisConfig.stride_s)")
+                   help=_STRIDE_HELP)
     a.add_argument("--hmm", default=None, help="decode the final passes with this tuned HMM (JSON from `contactjax tune`)")
     a.add_argument(
         "--task", default=None,
@@ -418,8 +421,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--preset", default="flexible", choices=["flexible", "rigid"])
     b.add_argument("--window", type=float, default=0.5, help="window length (s)")
     b.add_argument("--stride", type=float, default=0.0,
-                   help="time (s) between the centres of neighbouring window fits (0: a window on every "
-                   "analysis sample; k samples: ~1/k of the window fits' cost; AnalysisConfig.stride_s)")
+                   help=_STRIDE_HELP)
     b.add_argument("--grow-method", default="lm", choices=["lm", "newton"],
                    help="refit of pass 1's plane hypotheses: 'newton' is ~5x faster there, converged, and "
                    "can pick a different plane on a near tie (AnalysisConfig.grow_method)")
