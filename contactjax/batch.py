@@ -191,7 +191,7 @@ def run_batch(
     resume: bool = False,
     chunk: int | None = None,
     loader: Callable[[Path], Trial] = load_trial,
-    progress: bool = True,
+    progress: bool | Callable[[int], None] = True,
     diagnostics: bool = True,
     on_chunk: Callable[[list[TrialOutcome]], None] | None = None,
     summary_name: str = "summary.csv",
@@ -210,6 +210,9 @@ def run_batch(
     - `loader`: ``path -> Trial`` (default :func:`~contactjax.io.load_trial`). Every trial is
       loaded once to find its length bucket; past ``KEEP_LOADED_BYTES`` (1 GiB) of loaded
       arrays the rest are let go and loaded again when their chunk runs.
+    - `progress`: a progress bar on stderr (trials/s, ETA), or a callable given the number of
+      trials accounted for each time some are (what ``contactjax batch --processes`` uses to
+      show one bar for all its processes).
     - `diagnostics`: keep per-sample diagnostics in the result files.
     - `summary_name`: file name of the summary in ``out_dir`` (one per process in multi-host runs).
       It is written after the first chunk, then at most every ``SUMMARY_EVERY_S`` seconds
@@ -379,7 +382,18 @@ class _NullBar:
         pass
 
 
-def _progress_bar(total: int, enabled: bool):
+class _CallbackBar(_NullBar):
+    def __init__(self, report: Callable[[int], None]):
+        self.report = report
+
+    def update(self, n=1):
+        if n:
+            self.report(n)
+
+
+def _progress_bar(total: int, enabled):
+    if callable(enabled):
+        return _CallbackBar(enabled)
     if not enabled:
         return _NullBar()
     import sys

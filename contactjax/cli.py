@@ -302,6 +302,7 @@ def cmd_batch(args) -> int:
 
     from .batch import BatchError, run_batch
     from .lockstep import local_devices
+    from .procs import part_summary_name, progress_from_env
     from .readers import load_from_args
     from .segment import AnalysisConfig
 
@@ -320,12 +321,19 @@ def cmd_batch(args) -> int:
         except (OSError, ValueError) as e:
             _error(f"error: {e}")
             return 2
+    if args.processes != 1:
+        return _batch_processes(args)
     try:
         if args.distributed:
-            import jax
+            from .procs import initialize_distributed
 
-            jax.distributed.initialize()
+            try:
+                initialize_distributed()
+            except (RuntimeError, ValueError) as e:
+                _error(f"error: --distributed: jax.distributed.initialize failed: {e}")
+                return 2
         devices = local_devices(args.devices)
+        child_progress = progress_from_env()  # one of `batch --processes N`'s processes
         if len(devices) > 1 and devices[0].platform == "cpu" and (args.chunk or 1) > 1:
             _error(
                 f"warning: --devices {len(devices)} on the CPU: XLA's CPU runtime has hung sharded "
@@ -339,13 +347,15 @@ def cmd_batch(args) -> int:
             from .batch import discover
 
             inputs = discover(inputs)[jax.process_index() :: jax.process_count()]
-            summary = f"summary-{jax.process_index():03d}.csv" if jax.process_count() > 1 else "summary.csv"
+            # each process its own summary (`--processes` merges them, whatever their count)
+            several = jax.process_count() > 1 or child_progress is not None
+            summary = part_summary_name(jax.process_index()) if several else "summary.csv"
         else:
             summary = "summary.csv"
         outcomes = run_batch(
             inputs, args.out, cfg, hmm=hmm, devices=devices, resume=args.resume, chunk=args.chunk,
             loader=partial(load_from_args, args=args), diagnostics=not args.no_diagnostics,
-            summary_name=summary,
+            summary_name=summary, progress=child_progress or True,
         )
     except (BatchError, ValueError) as e:
         _error(f"error: {e}")
@@ -353,10 +363,71 @@ def cmd_batch(args) -> int:
     failed = [o for o in outcomes if o.status == "failed"]
     for o in failed:
         _error(f"error: {o.error}")
-    n_ok = sum(o.status == "ok" for o in outcomes)
-    n_res = sum(o.status == "resumed" for o in outcomes)
-    print(f"{n_ok} analysed, {n_res} resumed, {len(failed)} failed; results and summary.csv in {args.out}/")
+    if child_progress is None:  # the parent of `--processes` prints the whole batch's line
+        _print_counts([o.status for o in outcomes], args.out)
     return 2 if failed else 0
+
+
+def _print_counts(statuses, out) -> None:
+    n_ok, n_res, n_failed = (sum(s == k for s in statuses) for k in ("ok", "resumed", "failed"))
+    print(f"{n_ok} analysed, {n_res} resumed, {n_failed} failed; results and summary.csv in {out}/")
+
+
+def _child_argv(argv: list[str]) -> list[str]:
+    """``argv`` of a `batch --processes N` command without ``--processes N``, plus ``--distributed``."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+            continue
+        if a == "--processes":
+            skip = True
+            continue
+        if a.startswith("--processes="):
+            continue
+        out.append(a)
+    return out + ["--distributed"]
+
+
+def _batch_processes(args) -> int:
+    """`batch --processes N`: N JAX processes on this machine (:mod:`contactjax.procs`), one bar,
+    one merged summary.csv."""
+    from . import procs
+    from .batch import BatchError, discover, write_summary
+
+    if args.processes < 1:
+        _error(f"error: --processes {args.processes}: must be >= 1")
+        return 2
+    if args.distributed:
+        _error("error: --processes starts its own multi-process run on this machine; leave out --distributed")
+        return 2
+    try:
+        paths = discover(args.trials)
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+    except BatchError as e:
+        _error(f"error: {e}")
+        return 2
+    except OSError as e:
+        _error(f"error: --out {args.out}: cannot create output folder ({e.strerror or e})")
+        return 2
+    n = min(args.processes, len(paths))
+    cmd = [sys.executable, "-m", "contactjax.cli", *_child_argv(args.argv)]
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(paths), desc=f"batch ({n} processes)", unit="trial", file=sys.stderr, smoothing=0.1)
+    children, reads = procs.start(cmd, n)
+    try:
+        codes = procs.wait(children, reads, on_progress=bar.update)
+    finally:
+        bar.close()
+    rows = procs.merge_summaries(Path(args.out), paths, n, write_summary)
+    broken = [(i, c) for i, c in enumerate(codes) if c not in (0, 2)]
+    for i, c in broken:
+        how = f"was killed by signal {-c}" if c < 0 else f"exited with status {c}"
+        _error(f"error: process {i} of {n} {how}; its remaining trials have no result "
+               f"(rerun with --resume to finish them)")
+    _print_counts([r["status"] for r in rows], args.out)
+    return 2 if broken or any(c != 0 for c in codes) else 0
 
 
 _STRIDE_HELP = ("time (s) between the centres of neighbouring window fits (0: a window on every analysis "
@@ -434,6 +505,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "does not pay, 16 on a GPU)")
     b.add_argument("--hmm", default=None, help="tuned HMM (JSON from `contactjax tune`) for the final passes")
     b.add_argument("--no-diagnostics", action="store_true", help="leave per-sample diagnostics out of the result files")
+    b.add_argument("--processes", type=int, default=1,
+                   help="analyse with this many JAX processes on this machine, each pinned to its share "
+                   "of the cores and taking every N-th trial (a jax.distributed run on one host); on the "
+                   "CPU, where one process runs one trial at a time, set it to the number of cores")
     b.add_argument("--distributed", action="store_true",
                    help="multi-host run: call jax.distributed.initialize() (configured by its environment "
                    "variables) and analyse this process's share of the trials")
@@ -494,9 +569,14 @@ def _compile_cache() -> None:
 
 
 def main(argv=None) -> int:
+    from .procs import pin_from_env
+
+    pin_from_env()  # a process of `batch --processes N`: its cores, before JAX starts threads
     _host_devices(argv)
     _compile_cache()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    args.argv = argv
     return int(args.func(args) or 0)
 
 

@@ -405,6 +405,31 @@ def test_sigkill_then_resume_equals_uninterrupted_run(trial_dir, batch_run, tmp_
         _same_result(json.loads((out / f"{name}.json").read_text()), json.loads((ref / f"{src}.json").read_text()))
 
 
+def test_two_processes_give_the_one_process_results_and_one_summary(trial_dir, batch_run, tmp_path):
+    """``contactjax batch --processes 2``: two pinned JAX processes (jax.distributed on this
+    machine), each taking every second file, against the one-process run: the same result
+    files (bitwise, timings apart: each trial runs the same programs alone), one summary
+    in input order, the per-process summaries gone, the broken file reported."""
+    ref, _ = batch_run
+    out = tmp_path / "two"
+    cmd = [sys.executable, "-m", "contactjax.cli", "batch", str(trial_dir), "--out", str(out), "--processes", "2"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)  # a hang guard
+    assert proc.returncode == 2, proc.stderr[-3000:]  # the broken file fails, the others do not
+    assert "zz_broken.npz" in proc.stderr
+    assert "3 analysed, 0 resumed, 1 failed" in proc.stdout
+    assert sorted(p.name for p in out.iterdir()) == ["sim_000.json", "sim_001.json", "sim_002.json", "summary.csv"]
+    for name in ("sim_000", "sim_001", "sim_002"):
+        got, want = (json.loads((d / f"{name}.json").read_text()) for d in (out, ref))
+        got.pop("timings"), want.pop("timings")
+        assert got == want, name
+    rows = list(csv.DictReader((out / "summary.csv").open()))
+    ref_rows = list(csv.DictReader((ref / "summary.csv").open()))
+    assert [r["name"] for r in rows] == ["sim_000", "sim_001", "sim_002", "zz_broken"]
+    for r, q in zip(rows, ref_rows):
+        r.pop("time_s"), q.pop("time_s")
+        assert r == q
+
+
 @pytest.mark.slow  # also run by: python benchmarks/bench_batch.py --chunk 16
 def test_lockstep_pipeline_in_chunks_of_two_equals_one_at_a_time(trial_dir, batch_run, tmp_path):
     out, _ = batch_run
