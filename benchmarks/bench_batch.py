@@ -7,7 +7,14 @@ What it measures (one run, same machine, ratios in the same run):
    and seconds per trial, after a warm-up run that compiles every program (compile
    time reported apart). A plain loop of ``contactjax.analyze`` over the first
    ``--baseline`` trials is the baseline, timed in the same run.
-2. ``--long``: one trial of ``--long-samples`` samples at ``--long-rate`` Hz analysed
+2. ``--processes N`` (N >= 2): the same batch over N JAX processes on this machine, as
+   ``contactjax batch --processes N`` runs it (:mod:`contactjax.procs`: one
+   ``jax.distributed`` run, each process pinned to its share of the cores, taking every
+   N-th trial). Each process first analyses two warm-up trials (its compile), waits until
+   all have, then times its share; the figure is the span from the first start to the
+   last end. The command itself is also timed end to end, compile included
+   (``--cli-too``).
+3. ``--long``: one trial of ``--long-samples`` samples at ``--long-rate`` Hz analysed
    in a fresh subprocess: wall time and the process's peak resident memory
    (VmHWM from ``/proc/self/status``), so the figure is that trial's alone.
 
@@ -19,6 +26,7 @@ Usage::
     python benchmarks/bench_batch.py --sizes 1,10,100 --out bench_batch.json
     python benchmarks/bench_batch.py --sizes 1000 --devices 2
     python benchmarks/bench_batch.py --sizes 0 --long
+    python benchmarks/bench_batch.py --sizes 1000 --processes 2 --cli-too
 """
 
 from __future__ import annotations
@@ -99,6 +107,68 @@ def time_batch(folder: Path, out: Path, devices, chunk: int, config=None, cpu: l
     return dt
 
 
+def run_worker(spec_path: str) -> int:
+    """One process of ``--processes N``: warm up (compile) on its share of the warm-up trials,
+    wait for the others, then time its share of the trials. Writes ``spec["result"]-<i>.json``."""
+    from contactjax.batch import discover
+    from contactjax.procs import initialize_distributed, pin_from_env
+
+    pin_from_env()  # before JAX starts its threads (importing it starts none)
+    spec = json.loads(Path(spec_path).read_text())
+    initialize_distributed()
+    i, n = jax.process_index(), jax.process_count()
+    cfg = AnalysisConfig(**spec["config"])
+    # every warm-up trial in every process: each compiles what the main warm-up compiled
+    run_batch([spec["warm"]], Path(spec["out"]) / f"warm-{i}", cfg, progress=False, diagnostics=False)
+    ready = Path(spec["out"]) / "ready"
+    ready.mkdir(parents=True, exist_ok=True)
+    (ready / str(i)).touch()
+    while len(list(ready.iterdir())) < n:  # the timed part starts when every process has compiled
+        time.sleep(0.01)
+    mine = discover([spec["folder"]])[i::n]
+    t0, c0 = time.time(), time.process_time()
+    outcomes = run_batch(mine, Path(spec["out"]) / "results", cfg, progress=False, diagnostics=False)
+    t1, c1 = time.time(), time.process_time()
+    bad = [o.error for o in outcomes if o.status != "ok"]
+    Path(f"{spec['result']}-{i}.json").write_text(json.dumps(
+        {"process": i, "trials": len(mine), "start": t0, "end": t1, "cpu_s": c1 - c0, "failed": bad}))
+    return 0
+
+
+def time_processes(n_proc: int, warm: Path, folder: Path, tmp: Path, config: AnalysisConfig) -> dict:
+    """Steady-state wall time of the batch in ``folder`` over ``n_proc`` processes (see the
+    module docstring), and each process's share."""
+    from contactjax.procs import start, wait
+
+    spec = {"warm": str(warm), "folder": str(folder), "out": str(tmp / f"procs_{folder.name}"),
+            "result": str(tmp / f"procs_{folder.name}_timing"), "config": dict(config.__dict__)}
+    spec_path = tmp / f"procs_{folder.name}.json"
+    spec_path.write_text(json.dumps(spec))
+    children, reads = start([sys.executable, os.path.abspath(__file__), "--worker", str(spec_path)], n_proc)
+    codes = wait(children, reads)
+    if any(codes):
+        raise RuntimeError(f"--processes {n_proc}: worker return codes {codes}")
+    parts = [json.loads(Path(f"{spec['result']}-{i}.json").read_text()) for i in range(n_proc)]
+    failed = [e for p in parts for e in p["failed"]]
+    if failed:
+        raise RuntimeError(f"{len(failed)} trials failed, first: {failed[0]}")
+    span = max(p["end"] for p in parts) - min(p["start"] for p in parts)
+    return {"seconds": span, "cpu_s": sum(p["cpu_s"] for p in parts), "processes": parts}
+
+
+def time_cli(n_proc: int, folder: Path, out: Path) -> float:
+    """Wall seconds of ``contactjax batch folder --processes n_proc`` in a fresh process, compile included."""
+    cmd = [sys.executable, "-m", "contactjax.cli", "batch", str(folder), "--out", str(out), "--no-diagnostics"]
+    if n_proc > 1:
+        cmd += ["--processes", str(n_proc)]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    dt = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)}: exit {proc.returncode}: {proc.stderr[-1500:]}")
+    return dt
+
+
 # Peak memory is this process's VmHWM (/proc/self/status), not ru_maxrss: Linux keeps
 # ru_maxrss across fork + exec, so a child of a large benchmark process reports the
 # parent's resident size (1.9 GB "while loading" a 64 MB trial).
@@ -137,6 +207,9 @@ def run_long(samples: int, rate: float, folder: Path) -> dict:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--worker"]:
+        return run_worker(argv[1])
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="1,10,100", help="comma-separated trial counts (0: none)")
     ap.add_argument("--duration", type=float, default=60.0, help="seconds per trial")
@@ -156,6 +229,12 @@ def main(argv=None) -> int:
     ap.add_argument("--kernels", type=int, default=0,
                     help="also time each pipeline kernel over this many trials (analyze() loop, "
                     "after a pass that compiles them; 0 = skip)")
+    ap.add_argument("--processes", type=int, default=1,
+                    help="also time each size over this many JAX processes on this machine (each pinned "
+                    "to its share of the cores), as `contactjax batch --processes N` runs it")
+    ap.add_argument("--cli-too", action="store_true",
+                    help="with --processes: also time the `contactjax batch --processes N` command end to "
+                    "end in a fresh process (compile included)")
     ap.add_argument("--long", action="store_true", help="also time one long trial (subprocess, peak RSS)")
     ap.add_argument("--long-samples", type=int, default=1_000_000)
     ap.add_argument("--long-rate", type=float, default=1000.0)
@@ -222,6 +301,20 @@ def main(argv=None) -> int:
                        "speedup_vs_loop": base_per_trial / (dt / n), "cores_used": cpu[0] / dt}
                 report["rows"].append(row)
                 print(f"  {n} trials: {dt:.1f} s", flush=True)
+                if args.processes > 1:
+                    pr = time_processes(args.processes, warm, folder, tmp, cfg)
+                    dt = pr["seconds"]
+                    row = {"trials": n, "processes": args.processes, "seconds": dt, "trials_per_s": n / dt,
+                           "s_per_trial": dt / n, "speedup_vs_loop": base_per_trial / (dt / n),
+                           "cores_used": pr["cpu_s"] / dt, "per_process": pr["processes"]}
+                    report["rows"].append(row)
+                    print(f"  {n} trials over {args.processes} processes: {dt:.1f} s", flush=True)
+                    if args.cli_too:
+                        dt = time_cli(args.processes, folder, tmp / f"cli{n}")
+                        report.setdefault("cli_end_to_end", []).append(
+                            {"trials": n, "processes": args.processes, "seconds_with_compile": dt})
+                        print(f"  {n} trials, contactjax batch --processes {args.processes}, compile "
+                              f"included: {dt:.1f} s", flush=True)
         if args.long:
             print(f"long trial: {args.long_samples} samples at {args.long_rate:g} Hz (subprocess) ...", flush=True)
             report["long"] = run_long(args.long_samples, args.long_rate, tmp)
@@ -231,12 +324,15 @@ def main(argv=None) -> int:
         print(f"plain analyze() loop baseline (stride_s {info['baseline_stride_s']:g} s): "
               f"{report['baseline_s_per_trial']:.2f} s/trial; "
               f"compile {report['compile_s']:.1f} s (apart)")
-        print(f"| trials | wall (s) | trials/s | s/trial | vs analyze() loop | cores used (CPU s / wall s, of {os.cpu_count()}) |")
-        print("|---:|---:|---:|---:|---:|---:|")
+        print(f"| trials | processes | wall (s) | trials/s | s/trial | vs analyze() loop | cores used (CPU s / wall s, of {os.cpu_count()}) |")
+        print("|---:|---:|---:|---:|---:|---:|---:|")
         for r in report["rows"]:
-            print(f"| {r['trials']} | {r['seconds']:.1f} | {r['trials_per_s']:.3f} | {r['s_per_trial']:.2f} | "
-                  f"{r['speedup_vs_loop']:.2f}x | {r['cores_used']:.2f} |")
-        r1000 = [r for r in report["rows"] if r["trials"] >= 1000]
+            print(f"| {r['trials']} | {r.get('processes', 1)} | {r['seconds']:.1f} | {r['trials_per_s']:.3f} | "
+                  f"{r['s_per_trial']:.2f} | {r['speedup_vs_loop']:.2f}x | {r['cores_used']:.2f} |")
+        for c in report.get("cli_end_to_end", []):
+            print(f"`contactjax batch --processes {c['processes']}` on {c['trials']} trials, fresh process, "
+                  f"compile included: {c['seconds_with_compile']:.1f} s")
+        r1000 = sorted((r for r in report["rows"] if r["trials"] >= 1000), key=lambda r: r["seconds"])
         target = "1,000 trials in <= 60 s after compile"
         if r1000:
             print(f"target {target}: {'met' if r1000[0]['seconds'] <= 60 else 'NOT met'} ({r1000[0]['seconds']:.0f} s)")
