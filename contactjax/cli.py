@@ -302,7 +302,7 @@ def cmd_batch(args) -> int:
 
     from .batch import BatchError, run_batch
     from .lockstep import local_devices
-    from .procs import part_summary_name, progress_from_env
+    from .procs import ENV_PROGRESS_FD, part_summary_name, progress_from_env
     from .readers import load_from_args
     from .segment import AnalysisConfig
 
@@ -360,6 +360,10 @@ def cmd_batch(args) -> int:
     except (BatchError, ValueError) as e:
         _error(f"error: {e}")
         return 2
+    except KeyboardInterrupt:
+        if not os.environ.get(ENV_PROGRESS_FD):  # the parent of `--processes` says it once
+            _error("interrupted: the result files written so far are kept (rerun with --resume to finish)")
+        return 130
     failed = [o for o in outcomes if o.status == "failed"]
     for o in failed:
         _error(f"error: {o.error}")
@@ -415,9 +419,14 @@ def _batch_processes(args) -> int:
     from tqdm import tqdm
 
     bar = tqdm(total=len(paths), desc=f"batch ({n} processes)", unit="trial", file=sys.stderr, smoothing=0.1)
-    children, reads = procs.start(cmd, n)
     try:
-        codes = procs.wait(children, reads, on_progress=bar.update)
+        codes = procs.run(cmd, n, on_progress=bar.update)
+    except (KeyboardInterrupt, procs.Terminated) as e:
+        bar.close()
+        rows = procs.merge_summaries(Path(args.out), paths, n, write_summary)
+        _error(f"interrupted ({e or 'Ctrl-C'}): the processes were stopped; {sum(r['status'] == 'ok' for r in rows)} "
+               f"results written so far are kept (rerun with --resume to finish)")
+        return 143 if isinstance(e, procs.Terminated) else 130
     finally:
         bar.close()
     rows = procs.merge_summaries(Path(args.out), paths, n, write_summary)

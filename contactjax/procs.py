@@ -162,14 +162,37 @@ def start(cmd: Sequence[str], n: int, *, pin: bool = True, env: dict | None = No
     return procs, reads
 
 
+class Terminated(Exception):
+    """This process was asked to terminate (SIGTERM) while its children ran; they were stopped."""
+
+
+def run(cmd: Sequence[str], n: int, on_progress: Callable[[int], None] | None = None, **kw) -> list[int]:
+    """:func:`start` then :func:`wait`, with SIGTERM to this process (when it runs in the main
+    thread) raising :class:`Terminated` once the children are stopped, so that none is left
+    running on its own. ``kw`` goes to :func:`start`. **Returns:** the return codes."""
+    def terminate(signum, frame):
+        raise Terminated(f"terminated by signal {signum}")
+
+    main = threading.current_thread() is threading.main_thread()
+    old = signal.signal(signal.SIGTERM, terminate) if main else None
+    try:
+        children, reads = start(cmd, n, **kw)
+        return wait(children, reads, on_progress)
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, old)
+
+
 def wait(procs: list[subprocess.Popen], reads: list[int], on_progress: Callable[[int], None] | None = None,
          poll_s: float = 0.2) -> list[int]:
     """Wait for every process, feeding their progress lines to ``on_progress``.
 
     If one exits with an error other than 2 (``contactjax batch``'s "some trials failed") or is
-    killed, the others are stopped (SIGTERM, then SIGKILL after 10 s): a process that died
-    would leave them waiting at the multi-process run's shutdown barrier. On Ctrl-C the
-    children (same terminal, same signal) are waited for, then it is raised again.
+    killed, the others are stopped (SIGTERM, then SIGKILL after 10 s: JAX's multi-process
+    runtime catches SIGTERM): a process that died would leave them waiting at the
+    multi-process run's shutdown barrier. On Ctrl-C the children (same terminal, same
+    signal) get 30 s to stop by themselves, on any other exception none; then they are
+    stopped and the exception is raised again.
     **Returns:** the return codes, in process order.
     """
     lock = threading.Lock()
@@ -199,12 +222,14 @@ def wait(procs: list[subprocess.Popen], reads: list[int], on_progress: Callable[
                 stopping = True
                 _stop([p for p in procs if p.poll() is None])
             time.sleep(poll_s)
-    except KeyboardInterrupt:
+    except BaseException as e:
+        deadline = time.monotonic() + (30.0 if isinstance(e, KeyboardInterrupt) else 0.0)
         for p in procs:
             try:
-                p.wait(timeout=30)
+                p.wait(timeout=max(deadline - time.monotonic(), 0.0))
             except subprocess.TimeoutExpired:
-                p.kill()
+                pass
+        _stop([p for p in procs if p.poll() is None])
         raise
     for t in pumps:
         t.join(timeout=5)

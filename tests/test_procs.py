@@ -117,6 +117,46 @@ def test_a_killed_child_stops_the_others(tmp_path):
     assert codes[1] == -signal.SIGTERM  # stopped, not left waiting 600 s
 
 
+HARNESS = textwrap.dedent(
+    """
+    import sys
+    from contactjax import procs
+    child = (
+        "import os, signal, sys, time\\n"
+        "signal.signal(signal.SIGTERM, signal.SIG_IGN)  # as JAX's multi-process runtime catches it\\n"
+        "open(os.path.join(sys.argv[1], 'pid-' + os.environ['JAX_PROCESS_ID']), 'w').write(str(os.getpid()))\\n"
+        "time.sleep(600)\\n"
+    )
+    try:
+        procs.run([sys.executable, "-c", child, sys.argv[1]], 2, pin=False)
+    except procs.Terminated as e:
+        print("stopped:", e)
+        sys.exit(143)
+    """
+)
+
+
+def test_sigterm_to_the_parent_stops_its_children_even_if_they_ignore_it(tmp_path):
+    import time
+
+    harness = subprocess.Popen([sys.executable, "-c", HARNESS, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 300  # a hang guard, not a speed limit
+        while len(list(tmp_path.glob("pid-*"))) < 2 and time.monotonic() < deadline and harness.poll() is None:
+            time.sleep(0.05)
+        pids = [int(f.read_text()) for f in sorted(tmp_path.glob("pid-*"))]
+        assert len(pids) == 2
+        harness.send_signal(signal.SIGTERM)
+        out, _ = harness.communicate(timeout=300)
+    finally:
+        if harness.poll() is None:
+            harness.kill()
+    assert harness.returncode == 143 and "stopped: terminated by signal 15" in out
+    for pid in pids:  # killed (SIGKILL after the grace period) and reaped
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+
+
 def test_pin_from_env_ignores_a_bad_setting_with_a_warning():
     code = "from contactjax.procs import pin_from_env; pin_from_env(); print('ran')"
     env = dict(os.environ, CONTACTJAX_CPUS="zero")
