@@ -424,7 +424,7 @@ def _batch_processes(args) -> int:
     except (KeyboardInterrupt, procs.Terminated) as e:
         bar.close()
         rows = procs.merge_summaries(Path(args.out), paths, n, write_summary)
-        _error(f"interrupted ({e or 'Ctrl-C'}): the processes were stopped; {sum(r['status'] == 'ok' for r in rows)} "
+        _error(f"interrupted ({str(e) or 'Ctrl-C'}): the processes were stopped; {sum(r['status'] == 'ok' for r in rows)} "
                f"results written so far are kept (rerun with --resume to finish)")
         return 143 if isinstance(e, procs.Terminated) else 130
     finally:
