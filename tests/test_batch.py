@@ -409,24 +409,33 @@ def test_two_processes_give_the_one_process_results_and_one_summary(trial_dir, b
     """``contactjax batch --processes 2``: two pinned JAX processes (jax.distributed on this
     machine), each taking every second file, against the one-process run: the same result
     files (bitwise, timings apart: each trial runs the same programs alone), one summary
-    in input order, the per-process summaries gone, the broken file reported."""
+    in input order, the per-process summaries gone, the broken file reported. Two trials of
+    one length bucket and the broken file, so each process traces one bucket's programs."""
     ref, _ = batch_run
+    trials = tmp_path / "trials"
+    trials.mkdir()
+    names = ("sim_000", "sim_001", "zz_broken")
+    for name in names:
+        shutil.copy(trial_dir / f"{name}.npz", trials / f"{name}.npz")
     out = tmp_path / "two"
-    cmd = [sys.executable, "-m", "contactjax.cli", "batch", str(trial_dir), "--out", str(out), "--processes", "2"]
+    cmd = [sys.executable, "-m", "contactjax.cli", "batch", str(trials), "--out", str(out), "--processes", "2"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)  # a hang guard
     assert proc.returncode == 2, proc.stderr[-3000:]  # the broken file fails, the others do not
     assert "zz_broken.npz" in proc.stderr
-    assert "3 analysed, 0 resumed, 1 failed" in proc.stdout
-    assert sorted(p.name for p in out.iterdir()) == ["sim_000.json", "sim_001.json", "sim_002.json", "summary.csv"]
-    for name in ("sim_000", "sim_001", "sim_002"):
+    assert "2 analysed, 0 resumed, 1 failed" in proc.stdout
+    assert sorted(p.name for p in out.iterdir()) == ["sim_000.json", "sim_001.json", "summary.csv"]
+    for name in names[:2]:
         got, want = (json.loads((d / f"{name}.json").read_text()) for d in (out, ref))
         got.pop("timings"), want.pop("timings")
         assert got == want, name
     rows = list(csv.DictReader((out / "summary.csv").open()))
-    ref_rows = list(csv.DictReader((ref / "summary.csv").open()))
-    assert [r["name"] for r in rows] == ["sim_000", "sim_001", "sim_002", "zz_broken"]
-    for r, q in zip(rows, ref_rows):
-        r.pop("time_s"), q.pop("time_s")
+    ref_rows = {r["name"]: r for r in csv.DictReader((ref / "summary.csv").open())}
+    assert [r["name"] for r in rows] == list(names)
+    assert rows[2]["status"] == "failed" and str(trials / "zz_broken.npz") in rows[2]["error"]
+    for r in rows:
+        q = ref_rows[r["name"]]
+        for row in (r, q):
+            row.pop("time_s"), row.pop("path"), row.pop("error")  # other folder: other path
         assert r == q
 
 
