@@ -138,14 +138,13 @@ def run_worker(spec_path: str) -> int:
 def time_processes(n_proc: int, warm: Path, folder: Path, tmp: Path, config: AnalysisConfig) -> dict:
     """Steady-state wall time of the batch in ``folder`` over ``n_proc`` processes (see the
     module docstring), and each process's share."""
-    from contactjax.procs import start, wait
+    from contactjax.procs import run
 
     spec = {"warm": str(warm), "folder": str(folder), "out": str(tmp / f"procs_{folder.name}"),
             "result": str(tmp / f"procs_{folder.name}_timing"), "config": dict(config.__dict__)}
     spec_path = tmp / f"procs_{folder.name}.json"
     spec_path.write_text(json.dumps(spec))
-    children, reads = start([sys.executable, os.path.abspath(__file__), "--worker", str(spec_path)], n_proc)
-    codes = wait(children, reads)
+    codes = run([sys.executable, os.path.abspath(__file__), "--worker", str(spec_path)], n_proc)
     if any(codes):
         raise RuntimeError(f"--processes {n_proc}: worker return codes {codes}")
     parts = [json.loads(Path(f"{spec['result']}-{i}.json").read_text()) for i in range(n_proc)]

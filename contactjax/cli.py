@@ -422,7 +422,6 @@ def _batch_processes(args) -> int:
     try:
         codes = procs.run(cmd, n, on_progress=bar.update)
     except (KeyboardInterrupt, procs.Terminated) as e:
-        bar.close()
         rows = procs.merge_summaries(Path(args.out), paths, n, write_summary)
         _error(f"interrupted ({str(e) or 'Ctrl-C'}): the processes were stopped; {sum(r['status'] == 'ok' for r in rows)} "
                f"results written so far are kept (rerun with --resume to finish)")
