@@ -108,7 +108,7 @@ def time_batch(folder: Path, out: Path, devices, chunk: int, config=None, cpu: l
 
 
 def run_worker(spec_path: str) -> int:
-    """One process of ``--processes N``: warm up (compile) on its share of the warm-up trials,
+    """One process of ``--processes N``: warm up (compile) on all the warm-up trials,
     wait for the others, then time its share of the trials. Writes ``spec["result"]-<i>.json``."""
     from contactjax.batch import discover
     from contactjax.procs import initialize_distributed, pin_from_env
