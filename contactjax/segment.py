@@ -750,7 +750,7 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
     lt1 = task.safe_log([[1 - p_leave, p_leave], [p_leave, 1 - p_leave]])
     geom = None
     # best-scoring plane first; fall back to the next ones if its pooled fit is not physical
-    for n_init, theta_best, g_best in ranked[:6]:
+    for n_init, theta_best, g_best in ranked[:RANKED_PLANES]:
         obs1 = np.arcsinh(g_best / (4 * sigma0))[:, None]
         face1 = (_decode(obs1, np.ones_like(obs1, bool), task.PASS1_EMISSIONS, li1, lt1, N) == 1) & valid
         if face1.sum() < 8:
@@ -920,6 +920,8 @@ def _final_properties(poses, n0, theta, path, sigma, erode=0, last_fit=None):
 
 #: peg lengths (m) tried with every candidate window normal in pass 1
 HYP_LENGTHS = (0.04, 0.07, 0.11, 0.17, 0.27)
+#: pass 1 tries the pooled fits of this many best-ranked plane hypotheses, best first
+RANKED_PLANES = 6
 
 
 @batchable
@@ -944,14 +946,18 @@ def _window_dR(n, L, p, rot, mask):
 _normals_from_angles = batchable(jax.vmap(normal_from_angles))
 
 
-def _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, n_hyp=24, grow_method="lm", step=1):
+def _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, n_hyp=24, grow_method="lm", step=1,
+                           keep=RANKED_PLANES):
     """Grow the best-fitting windows into whole-trial plane hypotheses and rank them.
 
     Score = samples on the plane (within 3 sigma) minus twice the samples below it
     that lie outside one hole-sized disk: the only place the peg may be below the
-    face is the hole, so a wrong plane is penalised by the motion it cuts through.
+    face is the hole, so a wrong plane is penalised by the motion it cuts through
+    (:func:`_plane_score`; ranked by :func:`_rank_planes`, which scores only as many as
+    the best ``keep`` need).
     **Returns:** list of ``(normal (3,), theta [0, 0, d, R, L], face gaps (N,) m)``, best
-    first (empty when no hypothesis is physically plausible).
+    first (ties: in hypothesis order), at least the best ``keep`` of all hypotheses (all
+    of them when fewer are physically plausible; empty when none is).
     """
     # candidates: the best-fitting windows (any R, L: short windows rarely pin them),
     # each combined with a few peg lengths; for a fixed normal and L the face gap is
@@ -979,38 +985,72 @@ def _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, n_hyp=24, gr
     thg, g = np.asarray(thg), np.asarray(g)
     a = poses.rot[:, :, 2]
     normals_g = np.asarray(_normals_from_angles(thg[:, :2], n0))
+    ranked = _rank_planes(poses.p, a, valid, thg, g, normals_g, sigma0, keep)
+    return [(normals_g[h], np.array([0.0, 0.0, thg[h, 2], thg[h, 3], thg[h, 4]]), g[h]) for _, h in ranked]
+
+
+def _plane_score(p, a, valid, n, gh, R, L, sigma0):
+    """Pass 1's score of one grown plane hypothesis (normal ``n``, peg ``R``, ``L`` (m), its face
+    gaps ``gh`` (N,) m at the samples' positions ``p`` (N, 3) and axes ``a`` (N, 3)), or
+    ``None`` when it has fewer than 8 inliers or they do not rest on a face the peg points into.
+
+    Score = inliers (within 3 sigma of the plane, on a face the peg points into) that are
+    not over the hole, minus twice the samples below the plane outside one hole-sized disk
+    (with fewer than 3 samples below the plane: the inliers, nothing subtracted). It is at
+    most the number of inliers.
+    """
+    # the bottom rim can only rest on a face the peg points into (tilt < 60 deg)
+    into = -(a @ n) > 0.5
+    inl = (np.abs(gh) < 3 * sigma0) & valid & into
+    if inl.sum() < 8 or np.median(-(a[inl] @ n)) < np.cos(np.radians(45)):
+        return None
+    pen = (gh < -3 * sigma0) & valid
+    far = 0
+    n_on = int(inl.sum())
+    if pen.sum() >= 3:
+        b = p[pen] + L * a[pen]
+        lat = b - np.outer(b @ n, n)
+        centre = np.median(lat, axis=0)
+        far = int(np.sum(np.linalg.norm(lat - centre, axis=1) > 2.0 * R))
+        # a face contact cannot rest on the hole: inliers whose lowest rim point is
+        # over the hole region (a tilted entry seen through a wrong plane) do not count
+        w = n - (a[inl] @ n)[:, None] * a[inl]
+        w /= np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-12)
+        q = p[inl] + L * a[inl] - R * w
+        ql = q - np.outer(q @ n, n)
+        n_on = int(np.sum(np.linalg.norm(ql - centre, axis=1) > 0.9 * R))
+    if _DEBUG:
+        print(f"   hyp: n {np.round(n, 3)} R {R * 1e3:.2f} L {L * 1e3:.1f} on {n_on}/{int(inl.sum())} far {far} "
+              f"score {n_on - 2.0 * far}")
+    return n_on - 2.0 * far
+
+
+def _rank_planes(p, a, valid, thg, g, normals, sigma0, keep):
+    """The grown hypotheses (``thg`` (H, 5) = [beta1, beta2, d, R, L], face gaps ``g`` (H, N) m,
+    unit ``normals`` (H, 3)) with a physical peg (0.5 mm < R < 5 cm, 5 mm < L < 1 m) and a
+    :func:`_plane_score`, as ``(score, h)`` best first (ties: lower ``h`` first).
+
+    A score is at most the hypothesis' inlier count, so hypotheses are scored in
+    decreasing order of that count, and scoring stops when the next count is below the
+    ``keep``-th best score: those left cannot be among the best ``keep``. The list holds at
+    least the best ``keep`` of all hypotheses, exactly as scoring every one would order them.
+    """
+    # an upper bound of every hypothesis' inlier count (the threshold on the tilt loosened
+    # by far more than the rounding of the same products computed another way)
+    bound = np.sum((np.abs(g) < 3 * sigma0) & valid[None, :] & (-(normals @ a.T) > 0.5 - 1e-9), axis=1)
+    R, L = thg[:, 3], thg[:, 4]
+    physical = (5e-4 < R) & (R < 0.05) & (5e-3 < L) & (L < 1.0) & np.all(np.isfinite(g), axis=1)
+    cands = np.flatnonzero(physical)
+    cands = cands[np.argsort(-bound[cands], kind="stable")]
     ranked = []
-    for h in range(len(idx)):
-        R, L = thg[h, 3], thg[h, 4]
-        if not (5e-4 < R < 0.05 and 5e-3 < L < 1.0 and np.all(np.isfinite(g[h]))):
-            continue
-        n = normals_g[h]
-        # the bottom rim can only rest on a face the peg points into (tilt < 60 deg)
-        into = -(a @ n) > 0.5
-        inl = (np.abs(g[h]) < 3 * sigma0) & valid & into
-        if inl.sum() < 8 or np.median(-(a[inl] @ n)) < np.cos(np.radians(45)):
-            continue
-        pen = (g[h] < -3 * sigma0) & valid
-        far = 0
-        n_on = int(inl.sum())
-        if pen.sum() >= 3:
-            b = poses.p[pen] + L * a[pen]
-            lat = b - np.outer(b @ n, n)
-            centre = np.median(lat, axis=0)
-            far = int(np.sum(np.linalg.norm(lat - centre, axis=1) > 2.0 * R))
-            # a face contact cannot rest on the hole: inliers whose lowest rim point is
-            # over the hole region (a tilted entry seen through a wrong plane) do not count
-            w = n - (a[inl] @ n)[:, None] * a[inl]
-            w /= np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-12)
-            q = poses.p[inl] + L * a[inl] - R * w
-            ql = q - np.outer(q @ n, n)
-            n_on = int(np.sum(np.linalg.norm(ql - centre, axis=1) > 0.9 * R))
-        score = n_on - 2.0 * far
-        if _DEBUG:
-            print(f"   hyp {idx[h]}: n {np.round(n, 3)} R {R * 1e3:.2f} L {L * 1e3:.1f} on {n_on}/{int(inl.sum())} far {far} score {score}")
-        ranked.append((score, h, (n, np.array([0.0, 0.0, thg[h, 2], R, L]), g[h])))
-    ranked.sort(key=lambda x: -x[0])
-    return [r[2] for r in ranked]
+    for h in cands:
+        if len(ranked) >= keep and bound[h] < sorted(r[0] for r in ranked)[-keep]:
+            break
+        score = _plane_score(p, a, valid, normals[h], g[h], R[h], L[h], sigma0)
+        if score is not None:
+            ranked.append((score, int(h)))
+    ranked.sort(key=lambda x: (-x[0], x[1]))
+    return ranked
 
 
 def _initial_hole(poses, geom, inhole, cfg):

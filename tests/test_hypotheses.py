@@ -234,3 +234,52 @@ def test_grow_method_errors():
 
     with pytest.raises(AnalysisError, match="key 'grow_method'"):
         AnalysisConfig(grow_method="bfgs")
+
+
+def test_plane_ranking_scores_only_what_the_best_need(face_trial):
+    """Pass 1's ranking of plane hypotheses (`segment._rank_planes`, which stops scoring once
+    the rest cannot reach the best `keep`) against scoring every hypothesis and sorting:
+    the same best `keep`, in the same order, ties included (duplicated hypotheses), with
+    unphysical pegs and non-finite gaps left out; and it does stop early."""
+    from contactjax.geometry import tangent_basis
+    from contactjax.segment import _plane_score, _rank_planes
+
+    tr, poses = face_trial
+    _, _, (n, d, R, L) = _starts(tr)
+    p, rot = np.asarray(poses.p), np.asarray(poses.rot)
+    a = rot[:, :, 2]
+    N = p.shape[0]
+    valid = np.ones(N, bool)
+    valid[::17] = False
+    sigma = 5e-5
+    e1, e2 = (np.asarray(v) for v in tangent_basis(jnp.asarray(n)))
+    rng = np.random.default_rng(5)
+    rows = []
+    for k in range(48):
+        # from the true plane and peg to planes tilted and shifted far off
+        s = [0.0, 1e-3, 1e-2, 0.1][k % 4] * rng.standard_normal(5)
+        nh = n + s[0] * e1 + s[1] * e2
+        rows.append((nh / np.linalg.norm(nh), d + 2e-2 * s[2], R * (1 + s[3]), L * (1 + s[4])))
+    rows += rows[:12]  # duplicates: equal scores, ranked by index
+    rows.append((n, d, 0.2, L))  # no physical peg
+    rows.append((n, d, R, L))  # non-finite gaps below
+    normals = np.stack([r[0] for r in rows])
+    thg = np.array([[0.0, 0.0, dh, Rh, Lh] for _, dh, Rh, Lh in rows])
+    u = a @ normals.T  # (N, H)
+    g = (p @ normals.T + thg[:, 4] * u - thg[:, 2] - thg[:, 3] * np.sqrt(np.maximum(1 - u * u, 0))).T
+    g[-1, 5] = np.nan
+    H = len(rows)
+
+    brute = []
+    for h in range(H - 2):
+        score = _plane_score(p, a, valid, normals[h], g[h], thg[h, 3], thg[h, 4], sigma)
+        if score is not None:
+            brute.append((score, h))
+    brute.sort(key=lambda x: (-x[0], x[1]))
+    assert len(brute) >= 20 and len({s for s, _ in brute}) >= 5
+    assert brute[0][0] == brute[1][0]  # the best is tied with its duplicate
+    for keep in (1, 2, 6, 13, H):
+        got = _rank_planes(p, a, valid, thg, g, normals, sigma, keep)
+        assert got[:keep] == brute[:keep], keep
+        assert all(x in brute for x in got)
+    assert len(_rank_planes(p, a, valid, thg, g, normals, sigma, 1)) < len(brute)
