@@ -38,6 +38,9 @@ NEWTON_ITERS = 8
 #: then finish in groups of ``LM_GROUP`` (a batched loop runs at its slowest lane's pace)
 LM_FIRST = 15
 LM_GROUP = 16
+#: the spread subset of ``n_fit`` inliers is split in two tiers (hypotheses with at most
+#: ``n_fit // 2`` inliers refit on that many slots) when ``n_fit // 2`` is at least this
+SPLIT_MIN = 32
 
 
 def spread_subset(mask: Bool[Array, " N"], k: int):
@@ -78,7 +81,7 @@ def _grow_one(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, k_in:
     return theta, g
 
 
-def _lm_lanes(x0, lane_args, shared, max_iter: int, first: int, group: int):
+def _lm_lanes(x0, lane_args, shared, max_iter: int, first: int, group: int, active=None):
     """The face-model LM of every lane (``x0`` (H, 5)), as ``vmap(levenberg_marquardt)``.
 
     A batched ``while_loop`` runs at its slowest lane's pace, and in a growth round a
@@ -89,6 +92,8 @@ def _lm_lanes(x0, lane_args, shared, max_iter: int, first: int, group: int):
     the solutions are those of one loop over all lanes.
     ``lane_args`` holds each lane's (H, ...) arrays ``(n0, p, rot, mask)``, or ``(n0,
     mask)`` with ``shared = (p, rot)`` when every lane fits the same samples.
+    ``active`` (H,) bool, default all: only these lanes are finished in groups; the
+    others stop after the first ``first`` iterations (``first = 0``: they keep ``x0``).
     **Returns:** (H, 5) solutions.
     """
 
@@ -101,9 +106,12 @@ def _lm_lanes(x0, lane_args, shared, max_iter: int, first: int, group: int):
         return jax.lax.while_loop(lambda st: (st["it"] < until) & (~st["done"]), body, state)
 
     state = jax.vmap(lambda x, la: parts(la, shared)[0](x))(x0, lane_args)
-    state = jax.vmap(lambda st, la: run(st, la, shared, min(first, max_iter)))(state, lane_args)
+    if min(first, max_iter) > 0:
+        state = jax.vmap(lambda st, la: run(st, la, shared, min(first, max_iter)))(state, lane_args)
     H = x0.shape[0]
     pending = (~state["done"]) & (state["it"] < max_iter)
+    if active is not None:
+        pending = pending & active
     n_pending = jnp.sum(pending)
     n_groups = -(-H // group)
     order = jnp.argsort(~pending, stable=True)  # the unfinished lanes first
@@ -142,7 +150,18 @@ def _grow_lm_lanes(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, 
             x = _lm_lanes(th, (n0, inl), (p, rot), max_iter, first, group)
         else:
             idx, used = jax.vmap(lambda m: spread_subset(m, n_fit))(inl)
-            x = _lm_lanes(th, (n0, p[idx], rot[idx], used), (), max_iter, first, group)
+            k = n_fit // 2
+            if k < SPLIT_MIN:
+                x = _lm_lanes(th, (n0, p[idx], rot[idx], used), (), max_iter, first, group)
+            else:
+                # most hypotheses have at most k inliers, and for them the first k slots of
+                # the subset are the whole of it (spread_subset takes every inlier in order):
+                # they run on k slots; the few with more run on all n_fit, in groups
+                big = jnp.sum(inl, axis=1) > k
+                x = _lm_lanes(th, (n0, p[idx[:, :k]], rot[idx[:, :k]], used[:, :k]), (), max_iter, first,
+                              group, active=~big)
+                x_big = _lm_lanes(th, (n0, p[idx], rot[idx], used), (), max_iter, 0, group, active=big)
+                x = jnp.where(big[:, None], x_big, x)
         return jnp.where(jnp.all(jnp.isfinite(x), axis=1, keepdims=True), x, th)
 
     theta = jax.lax.fori_loop(0, rounds, body, theta)
@@ -211,7 +230,10 @@ def grow_face_hypotheses(
 
     ``method="lm"`` refits every hypothesis for ``LM_FIRST`` iterations together and
     finishes the unfinished ones ``LM_GROUP`` at a time (`_lm_lanes`): the solutions
-    of one batched LM loop, which would run at its slowest hypothesis' pace.
+    of one batched LM loop, which would run at its slowest hypothesis' pace. A round's
+    hypotheses with at most ``n_fit // 2`` inliers (most of them: free motion near a
+    plane) refit on ``n_fit // 2`` slots, which hold all their inliers; the others on
+    ``n_fit``, in groups of ``LM_GROUP`` (the same fits up to rounding).
 
     ``method="newton"`` refits by exact-Newton steps on the normal's two angles with
     (d, R, L) solved exactly (:mod:`contactjax.facefit`, ``NEWTON_ITERS`` per round, all

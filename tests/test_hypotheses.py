@@ -218,8 +218,17 @@ def test_grow_lanes_equal_per_hypothesis_growth(face_trial):
     for n_fit in (64, N):
         ref = jax.jit(jax.vmap(lambda t, n, k=n_fit: _grow_one(t, n, p, rot, valid, 5e-5, 3, 30, 3.0, k)))(theta, n0)
         out = jax.jit(lambda t, n, k=n_fit: _grow_lm_lanes(t, n, p, rot, valid, 5e-5, 3, 30, 3.0, k, 8, 8))(theta, n0)
-        np.testing.assert_allclose(np.asarray(out[0]), np.asarray(ref[0]), rtol=1e-10, atol=1e-13)
-        np.testing.assert_allclose(np.asarray(out[1]), np.asarray(ref[1]), rtol=0, atol=1e-12)
+        if n_fit == 64:
+            # both tiers of the subset refit: hypotheses with at most 32 inliers refit on 32
+            # slots (the same samples in the same order; sums of other lengths round
+            # differently, and LM's unconverged lanes carry that on), the others on 64
+            inl = np.sum((np.abs(np.asarray(ref[1])) < 3 * 5e-5) & np.asarray(valid), axis=1)
+            assert np.sum(inl <= 32) >= 3 and np.sum(inl > 32) >= 3
+            np.testing.assert_allclose(np.asarray(out[0]), np.asarray(ref[0]), rtol=1e-8, atol=1e-11)
+            np.testing.assert_allclose(np.asarray(out[1]), np.asarray(ref[1]), rtol=0, atol=1e-10)
+        else:
+            np.testing.assert_allclose(np.asarray(out[0]), np.asarray(ref[0]), rtol=1e-10, atol=1e-13)
+            np.testing.assert_allclose(np.asarray(out[1]), np.asarray(ref[1]), rtol=0, atol=1e-12)
 
 
 def test_grow_method_errors():
@@ -283,3 +292,36 @@ def test_plane_ranking_scores_only_what_the_best_need(face_trial):
         assert got[:keep] == brute[:keep], keep
         assert all(x in brute for x in got)
     assert len(_rank_planes(p, a, valid, thg, g, normals, sigma, 1)) < len(brute)
+
+
+def test_grow_subset_tiers_equal_one_subset_refit(face_trial):
+    """The 'lm' growth refits hypotheses with at most n_fit / 2 inliers on n_fit / 2 slots
+    and the others on n_fit: against `_grow_one` on n_fit slots for all, with hypotheses
+    whose inlier counts fall in every range (few, up to n_fit / 2, up to n_fit, more)."""
+    from contactjax.hypotheses import _grow_lm_lanes, _grow_one
+
+    tr, poses = face_trial
+    theta, n0, _ = _starts(tr)
+    rng = np.random.default_rng(4)
+    H, n_fit, sigma = 24, 64, 5e-5
+    scale = np.geomspace(1e-5, 2e-3, H)[:, None] * np.array([5, 5, 1, 1, 1])
+    theta = jnp.asarray(np.asarray(theta)[:1] + scale * rng.standard_normal((H, 5)))
+    n0 = jnp.asarray(np.repeat(np.asarray(n0)[:1], H, 0))
+    N = poses.t.shape[0]
+    p, rot = jnp.asarray(poses.p), jnp.asarray(poses.rot)
+    valid = jnp.asarray(rng.random(N) > 0.05)
+    counts = []
+    for rounds in range(3):
+        th, g = jax.jit(jax.vmap(lambda t, n, r=rounds: _grow_one(t, n, p, rot, valid, sigma, r, 30, 3.0, n_fit)))(
+            theta, n0)
+        into = -np.asarray(rot)[:, :, 2] @ np.asarray(_normals(th[:, :2], n0)).T > 0.5  # (N, H)
+        counts.append(np.sum((np.abs(np.asarray(g)) < 3 * sigma) & np.asarray(valid) & into.T, axis=1))
+    counts = np.concatenate(counts)  # every round's inlier count of every hypothesis
+    for lo, hi in ((8, n_fit // 2), (n_fit // 2 + 1, n_fit), (n_fit + 1, N)):
+        assert np.sum((counts >= lo) & (counts <= hi)) >= 2, (lo, hi, counts)
+    ref = jax.jit(jax.vmap(lambda t, n: _grow_one(t, n, p, rot, valid, sigma, 3, 30, 3.0, n_fit)))(theta, n0)
+    out = jax.jit(lambda t, n: _grow_lm_lanes(t, n, p, rot, valid, sigma, 3, 30, 3.0, n_fit))(theta, n0)
+    # the same samples in the same order; sums of other lengths round differently, and an
+    # unconverged LM carries that on (rad and m: 1e-9 is far below the noise's effect)
+    np.testing.assert_allclose(np.asarray(out[0]), np.asarray(ref[0]), rtol=1e-8, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(out[1]), np.asarray(ref[1]), rtol=0, atol=1e-9)
