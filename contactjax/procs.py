@@ -81,6 +81,13 @@ def pin_from_env() -> None:
     try:
         cpus = {int(c) for c in spec.split(",") if c.strip()}
         os.sched_setaffinity(0, cpus)
+        # threads started before this call keep their affinity (numpy's import starts
+        # OpenBLAS's pool): pin them too, where Linux lists them
+        for tid in (os.listdir("/proc/self/task") if os.path.isdir("/proc/self/task") else []):
+            try:
+                os.sched_setaffinity(int(tid), cpus)
+            except OSError:
+                pass  # a thread that has ended since
     except (ValueError, OSError) as e:
         print(f"warning: {ENV_CPUS}={spec!r}: cannot pin this process ({e}); running unpinned", file=sys.stderr)
 
@@ -146,6 +153,8 @@ def start(cmd: Sequence[str], n: int, *, pin: bool = True, env: dict | None = No
             e.update({ENV_COORDINATOR: address, ENV_NUM: str(n), ENV_ID: str(i), ENV_PROGRESS_FD: str(w)})
             if groups is not None:
                 e[ENV_CPUS] = ",".join(str(c) for c in groups[i])
+                # a BLAS pool of one thread per core of the machine would spin on the others' cores
+                e.setdefault("OPENBLAS_NUM_THREADS", str(len(groups[i])))
             else:
                 e.pop(ENV_CPUS, None)
             try:

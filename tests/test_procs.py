@@ -65,7 +65,7 @@ CHILD = textwrap.dedent(
     aff = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
     with open(os.path.join(sys.argv[1], f"child-{i}.json"), "w") as fh:
         json.dump({k: os.environ.get(k) for k in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES",
-                   "JAX_PROCESS_ID", "CONTACTJAX_CPUS")} | {"affinity": aff}, fh)
+                   "JAX_PROCESS_ID", "CONTACTJAX_CPUS", "OPENBLAS_NUM_THREADS")} | {"affinity": aff}, fh)
     mode = sys.argv[2]
     if mode == "die" and i == 0:
         os.kill(os.getpid(), 9)
@@ -108,7 +108,34 @@ def test_each_child_is_pinned_to_its_own_cpus(tmp_path):
     for c, g in zip(info, groups):
         assert c["affinity"] == g
         assert c["CONTACTJAX_CPUS"] == ",".join(map(str, g))
+        # a BLAS pool no larger than its cores (unless this run set the variable itself)
+        assert c["OPENBLAS_NUM_THREADS"] == os.environ.get("OPENBLAS_NUM_THREADS", str(len(g)))
     assert sorted(x for c in info for x in c["affinity"]) == cpus
+
+
+@affinity
+def test_pinning_covers_threads_started_before_it():
+    """numpy's import starts OpenBLAS's thread pool before `pin_from_env` runs; those threads
+    (here: one started by hand, and numpy's) are pinned too, not only the calling one."""
+    cpu = procs.available_cpus()[-1]
+    code = textwrap.dedent(
+        """
+        import os, threading
+        import numpy  # noqa: F401  (its BLAS pool, where it starts one)
+        ev = threading.Event()
+        t = threading.Thread(target=ev.wait)
+        t.start()
+        from contactjax.procs import pin_from_env
+        pin_from_env()
+        print(sorted(os.sched_getaffinity(t.native_id)))
+        print(sorted({c for tid in os.listdir("/proc/self/task") for c in os.sched_getaffinity(int(tid))}))
+        ev.set()
+        """
+    )
+    env = dict(os.environ, CONTACTJAX_CPUS=str(cpu))
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split("\n")[:2] == [f"[{cpu}]", f"[{cpu}]"]
 
 
 def test_a_killed_child_stops_the_others(tmp_path):
@@ -153,6 +180,52 @@ def test_sigterm_to_the_parent_stops_its_children_even_if_they_ignore_it(tmp_pat
             harness.kill()
     assert harness.returncode == 143 and "stopped: terminated by signal 15" in out
     for pid in pids:  # killed (SIGKILL after the grace period) and reaped
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+
+
+CTRL_C_HARNESS = textwrap.dedent(
+    """
+    import sys
+    from contactjax import procs
+    child = (
+        "import os, sys, time\\n"
+        "open(os.path.join(sys.argv[1], 'pid-' + os.environ['JAX_PROCESS_ID']), 'w').write(str(os.getpid()))\\n"
+        "time.sleep(600)\\n"
+    )
+    try:
+        procs.run([sys.executable, "-c", child, sys.argv[1]], 2, pin=False)
+    except KeyboardInterrupt:
+        print("interrupted")
+        sys.exit(130)
+    """
+)
+
+
+def test_ctrl_c_to_the_process_group_ends_the_parent_after_its_children(tmp_path):
+    """Ctrl-C in a terminal sends SIGINT to the whole foreground group: the children stop,
+    the parent waits for them and raises KeyboardInterrupt, and none is left running. The
+    group is a new session, and SIGINT is restored to its default there, so the test does
+    not depend on how pytest was started (a background job ignores SIGINT)."""
+    import time
+
+    harness = subprocess.Popen(
+        [sys.executable, "-c", CTRL_C_HARNESS, str(tmp_path)], stdout=subprocess.PIPE, text=True,
+        start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    try:
+        deadline = time.monotonic() + 300  # a hang guard, not a speed limit
+        while len(list(tmp_path.glob("pid-*"))) < 2 and time.monotonic() < deadline and harness.poll() is None:
+            time.sleep(0.05)
+        pids = [int(f.read_text()) for f in sorted(tmp_path.glob("pid-*"))]
+        assert len(pids) == 2
+        os.killpg(harness.pid, signal.SIGINT)
+        out, _ = harness.communicate(timeout=300)
+    finally:
+        if harness.poll() is None:
+            os.killpg(harness.pid, signal.SIGKILL)
+    assert harness.returncode == 130 and "interrupted" in out
+    for pid in pids:  # stopped and reaped by the parent
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
 
