@@ -29,6 +29,7 @@ import numpy as np
 from . import metrics
 from .estimate import bucket_size
 from .io import Trial, TrialError, _atomic_write, load_trial, read_json, write_json_atomic
+from .blas import with_single_threaded_blas
 from .lockstep import Lockstep
 from .mappings import release_compiled_programs
 from .results import Result
@@ -181,6 +182,7 @@ KEEP_LOADED_BYTES = 1 << 30
 SUMMARY_EVERY_S = 5.0
 
 
+@with_single_threaded_blas  # around the whole loop: lock-step trial threads nest their limits in it
 def run_batch(
     inputs: Iterable[str | os.PathLike],
     out_dir: str | os.PathLike,

@@ -579,6 +579,9 @@ def _compile_cache() -> None:
 def main(argv=None) -> int:
     from .procs import pin_from_env
 
+    # BLAS on one thread (contactjax.blas): jaxlib's LAPACK library is loaded at the first
+    # analysis and reads this then; numpy's, loaded already, is limited per analysis
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     pin_from_env()  # a process of `batch --processes N`: its cores, before JAX starts threads
     _host_devices(argv)
     _compile_cache()

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import hmm, task
+from .blas import with_single_threaded_blas
 from .estimate import Poses, bucket_size, hold_nearest, make_windows, pad_poses, prepare_poses, window_step
 from .io import Trial
 from .lm import levenberg_marquardt
@@ -453,6 +454,7 @@ def _hold(values: np.ndarray, centres: np.ndarray, n: int) -> np.ndarray:
 # --------------------------------------------------------------------------- pipeline
 
 
+@with_single_threaded_blas
 def analyze_task(trial: Trial, spec: TaskSpec) -> Result:
     """Segment ``trial`` into the states of ``spec`` and estimate the models' parameters.
 

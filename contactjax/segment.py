@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import contacts, hmm, task
+from .blas import with_single_threaded_blas
 from .estimate import (
     PegPlane,
     Poses,
@@ -666,6 +667,7 @@ def window_length(cfg: AnalysisConfig, dt: float) -> float:
     return max(cfg.window_s, MIN_WINDOW_SAMPLES * dt)
 
 
+@with_single_threaded_blas
 def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Result:
     """Segment one trial into contact states and estimate the contact geometry.
 
