@@ -52,6 +52,9 @@ def _prelude_devices(argv):
 
 
 _prelude_devices(sys.argv)
+# as the contactjax command runs (contactjax.cli.main): BLAS on one thread, set before
+# numpy's and jaxlib's OpenBLAS start their pools (contactjax.blas)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
