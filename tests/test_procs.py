@@ -163,16 +163,22 @@ HARNESS = textwrap.dedent(
 )
 
 
-def test_sigterm_to_the_parent_stops_its_children_even_if_they_ignore_it(tmp_path):
+def _children_of(harness, tmp_path, n=2):
+    """The pids a stand-in parent's ``n`` children write to ``tmp_path``, once all have."""
     import time
 
+    deadline = time.monotonic() + 300  # a hang guard, not a speed limit
+    while len(list(tmp_path.glob("pid-*"))) < n and time.monotonic() < deadline and harness.poll() is None:
+        time.sleep(0.05)
+    pids = [int(f.read_text()) for f in sorted(tmp_path.glob("pid-*"))]
+    assert len(pids) == n
+    return pids
+
+
+def test_sigterm_to_the_parent_stops_its_children_even_if_they_ignore_it(tmp_path):
     harness = subprocess.Popen([sys.executable, "-c", HARNESS, str(tmp_path)], stdout=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 300  # a hang guard, not a speed limit
-        while len(list(tmp_path.glob("pid-*"))) < 2 and time.monotonic() < deadline and harness.poll() is None:
-            time.sleep(0.05)
-        pids = [int(f.read_text()) for f in sorted(tmp_path.glob("pid-*"))]
-        assert len(pids) == 2
+        pids = _children_of(harness, tmp_path)
         harness.send_signal(signal.SIGTERM)
         out, _ = harness.communicate(timeout=300)
     finally:
@@ -207,18 +213,12 @@ def test_ctrl_c_to_the_process_group_ends_the_parent_after_its_children(tmp_path
     the parent waits for them and raises KeyboardInterrupt, and none is left running. The
     group is a new session, and SIGINT is restored to its default there, so the test does
     not depend on how pytest was started (a background job ignores SIGINT)."""
-    import time
-
     harness = subprocess.Popen(
         [sys.executable, "-c", CTRL_C_HARNESS, str(tmp_path)], stdout=subprocess.PIPE, text=True,
         start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
-        deadline = time.monotonic() + 300  # a hang guard, not a speed limit
-        while len(list(tmp_path.glob("pid-*"))) < 2 and time.monotonic() < deadline and harness.poll() is None:
-            time.sleep(0.05)
-        pids = [int(f.read_text()) for f in sorted(tmp_path.glob("pid-*"))]
-        assert len(pids) == 2
+        pids = _children_of(harness, tmp_path)
         os.killpg(harness.pid, signal.SIGINT)
         out, _ = harness.communicate(timeout=300)
     finally:
