@@ -5,11 +5,11 @@ hypotheses by 3), and its JAX programs make thousands of tiny LAPACK calls a tri
 window fits' SVD condition numbers and linear solves), which jaxlib runs through SciPy's
 OpenBLAS. Both OpenBLAS builds keep a pool of one thread per core and wake it for such
 calls; the pool then spins on the cores XLA's own threads and the other ``--processes``
-use. With both on one thread an ``analyze()`` loop over 60 s / 25 Hz trials ran 1.2-1.5x
-faster on two cores (benchmarks/README.md). The limit holds for the duration of an
-analysis and is lifted after, so BLAS threading elsewhere in the user's program is left as
-it was. The command line goes further: ``contactjax`` sets ``OPENBLAS_NUM_THREADS=1``
-(unless set) before either library starts its pool (:func:`contactjax.cli.main`).
+use. With both on one thread 60 s / 25 Hz trials ran 1.2-1.4x faster on two cores
+(benchmarks/README.md, session 19). The limit holds for the duration of an analysis and
+is lifted after, so BLAS threading elsewhere in the user's program is left as it was. The
+command line goes further: ``contactjax`` sets ``OPENBLAS_NUM_THREADS=1`` (unless set)
+before jaxlib's library is loaded and starts its pool (:func:`contactjax.cli.main`).
 """
 
 from __future__ import annotations
