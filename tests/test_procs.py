@@ -192,7 +192,8 @@ def test_sigterm_to_the_parent_stops_its_children_even_if_they_ignore_it(tmp_pat
 
 CTRL_C_HARNESS = textwrap.dedent(
     """
-    import sys
+    import signal, sys
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # even if started with SIGINT ignored
     from contactjax import procs
     child = (
         "import os, sys, time\\n"
@@ -211,11 +212,12 @@ CTRL_C_HARNESS = textwrap.dedent(
 def test_ctrl_c_to_the_process_group_ends_the_parent_after_its_children(tmp_path):
     """Ctrl-C in a terminal sends SIGINT to the whole foreground group: the children stop,
     the parent waits for them and raises KeyboardInterrupt, and none is left running. The
-    group is a new session, and SIGINT is restored to its default there, so the test does
-    not depend on how pytest was started (a background job ignores SIGINT)."""
+    group is a new session whose parent installs Python's SIGINT handler itself, so the
+    test does not depend on how pytest was started (a background job ignores SIGINT; its
+    children then get the default action back at exec)."""
     harness = subprocess.Popen(
         [sys.executable, "-c", CTRL_C_HARNESS, str(tmp_path)], stdout=subprocess.PIPE, text=True,
-        start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        start_new_session=True,
     )
     try:
         pids = _children_of(harness, tmp_path)
