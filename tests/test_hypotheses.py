@@ -68,8 +68,11 @@ def test_grow_all_samples_equals_original(face_trial):
     args = (theta, n0, jnp.asarray(poses.p), jnp.asarray(poses.rot), jnp.ones(poses.t.shape[0], bool), 5e-5)
     ref_th, ref_g = estimate.grow_face_hypotheses(*args)
     th, g = grow_face_hypotheses(*args, n_fit=None)
-    np.testing.assert_allclose(np.asarray(th), np.asarray(ref_th), rtol=0, atol=1e-12)
-    np.testing.assert_allclose(np.asarray(g), np.asarray(ref_g), rtol=0, atol=1e-12)
+    # the original's LM takes jacfwd's Jacobian, this one the closed form: equal up to rounding,
+    # which the rounds' unconverged iterations along the flat (R, L) valley carry to ~1e-9
+    # (3e-7 relative) on AVX-512 CPUs (1e-12 on AVX2 ones); a wrong growth is off by far more
+    np.testing.assert_allclose(np.asarray(th), np.asarray(ref_th), rtol=1e-6, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(ref_g), rtol=0, atol=1e-8)
 
 
 @pytest.mark.parametrize("method", ["lm", "newton"])
