@@ -21,7 +21,15 @@ from .chunking import map_rows
 from .lockstep import batchable
 from .geometry import dot3, normal_from_angles, safe_sqrt, tangent_basis
 from .io import Trial
-from .lm import CONVERGED, MAX_ITERATIONS, NONFINITE, LMResult, condition_number, levenberg_marquardt
+from .lm import (
+    CONVERGED,
+    MAX_ITERATIONS,
+    NONFINITE,
+    LMResult,
+    condition_number,
+    levenberg_marquardt,
+    solve_pivoted,
+)
 
 
 @dataclass(frozen=True)
@@ -221,6 +229,53 @@ def face_jacobian(theta: Float[Array, "5"], args) -> Float[Array, "M 5"]:
     return jnp.where(mask[:, None], J, 0.0)
 
 
+def face_residuals_soa(theta: Float[Array, "5"], args) -> Float[Array, " M"]:
+    """:func:`face_residuals` with the samples' positions and tool axes component-major:
+    ``args = (n0 (3,), P (3, M) m, A (3, M), mask (M,))`` with ``P[k] = p[:, k]`` and
+    ``A[k] = rot[:, k, 2]``. The same operations in the same order, so the same values, bit
+    for bit.
+
+    Under ``vmap`` (windows, hypotheses) each component is then a contiguous (M,) row instead
+    of a stride-3 (positions) or stride-9 (axes inside the rotations) column, which the CPU's
+    vector units load at a fraction of the cost (``benchmarks/README.md``).
+    """
+    n0, P, A, mask = args
+    n = normal_from_angles(theta[:2], n0)
+    na = n[0] * A[0] + n[1] * A[1] + n[2] * A[2]
+    L = theta[4]
+    b0, b1, b2 = P[0] + L * A[0], P[1] + L * A[1], P[2] + L * A[2]
+    r = (n[0] * b0 + n[1] * b1 + n[2] * b2) - theta[2] - theta[3] * safe_sqrt(1.0 - na * na)
+    return jnp.where(mask, r, 0.0)
+
+
+def face_jacobian_soa(theta: Float[Array, "5"], args) -> Float[Array, "M 5"]:
+    """:func:`face_jacobian` for :func:`face_residuals_soa`'s component-major ``args``
+    (the same values, bit for bit)."""
+    n0, P, A, mask = args
+    e1, e2 = tangent_basis(n0)
+    v = n0 + theta[0] * e1 + theta[1] * e2
+    nv = jnp.sqrt(dot3(v, v))
+    n = v / nv
+    t1 = (e1 - dot3(n, e1) * n) / nv
+    t2 = (e2 - dot3(n, e2) * n) / nv
+
+    def rows(X, y):  # dot3 of every sample's X with the vector y
+        return X[0] * y[0] + X[1] * y[1] + X[2] * y[2]
+
+    u = rows(A, n)
+    x = 1.0 - u * u
+    pos = x > 1e-30  # safe_sqrt's threshold
+    s = jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+    c = theta[4] + theta[3] * jnp.where(pos, u / jnp.where(pos, s, 1.0), 0.0)
+    J = jnp.stack([rows(P, t1) + c * rows(A, t1), rows(P, t2) + c * rows(A, t2), -jnp.ones_like(u), -s, u], axis=1)
+    return jnp.where(mask[:, None], J, 0.0)
+
+
+def face_soa(p: Float[Array, "M 3"], rot: Float[Array, "M 3 3"]):
+    """Positions and tool axes component-major, ``(P (3, M), A (3, M))``, for :func:`face_residuals_soa`."""
+    return p.T, rot[:, :, 2].T
+
+
 def _cone_normals(n0: Float[Array, "3"], angles_deg=(0.0, 10.0, 20.0), n_az: int = 6):
     e1, e2 = tangent_basis(n0)
     out = [n0]
@@ -237,14 +292,20 @@ def face_linear_init(n, p, rot, mask):
 
     Returns ``(theta0 = [0, 0, d, R, L], sum of squared residuals)``.
     """
-    a = rot[:, :, 2]
-    na = dot3(a, n)
+    return _face_linear_init_soa(n, *face_soa(p, rot), mask)
+
+
+def _face_linear_init_soa(n, P, A, mask):
+    """:func:`face_linear_init` on component-major samples (:func:`face_soa`), the same values."""
+    na = A[0] * n[0] + A[1] * n[1] + A[2] * n[2]
     X = jnp.stack([na, -safe_sqrt(1.0 - na * na), -jnp.ones_like(na)], axis=-1)
-    y = -dot3(p, n)
+    y = -(P[0] * n[0] + P[1] * n[1] + P[2] * n[2])
     w = mask.astype(X.dtype)
     A = (X * w[:, None]).T @ X + 1e-18 * jnp.eye(3)
     rhs = (X * w[:, None]).T @ y
-    sol = jnp.linalg.solve(A, rhs)
+    # elementwise and pivoted, as LAPACK's LU: under vmap a LAPACK call per window and
+    # candidate normal was most of the face fit's start
+    sol = solve_pivoted(A, rhs)
     res = (X @ sol - y) * w
     L, R, d = sol
     return jnp.stack([0.0, 0.0, d, R, L]), jnp.sum(res * res)
@@ -362,10 +423,11 @@ def fit_face_window_lm5(p, rot, mask, max_iter: int = 30):
     a_mean = jnp.sum(rot[:, :, 2] * mask[:, None], axis=0)
     n_c = -a_mean / jnp.linalg.norm(a_mean)
     cands = _cone_normals(n_c)
-    thetas, sse = jax.vmap(lambda n: face_linear_init(n, p, rot, mask))(cands)
+    P, A = face_soa(p, rot)  # the values of face_residuals / face_jacobian, fetched faster
+    thetas, sse = jax.vmap(lambda n: _face_linear_init_soa(n, P, A, mask))(cands)
     k = jnp.argmin(jnp.where(jnp.isfinite(sse), sse, jnp.inf))
     n0, theta0 = cands[k], thetas[k]
-    res = levenberg_marquardt(face_residuals, theta0, (n0, p, rot, mask), max_iter=max_iter, jac=face_jacobian)
+    res = levenberg_marquardt(face_residuals_soa, theta0, (n0, P, A, mask), max_iter=max_iter, jac=face_jacobian_soa)
     m = jnp.sum(mask)
     return res, n0, _rms(res.cost, m, 5)
 
@@ -587,14 +649,35 @@ def _lateral_mean(geom: PegPlane, p, rot, mask):
     return jnp.dot(bm, e1), jnp.dot(bm, e2)
 
 
+def _inserted_fit(c, qb, mask) -> LMResult:
+    """Model 4's least-squares fit in closed form, as an :class:`~contactjax.lm.LMResult`.
+
+    ``qb - (cu, cv)`` is linear in the hole position with the Jacobian ``-I`` at every sample,
+    so the minimiser is the masked mean ``c`` of the bottom centres' plane coordinates ``qb``
+    (M, 2) (:func:`_lateral_mean`), reached in no iteration, and the column-normalised
+    Jacobian's condition number is 1 (``inf`` with no sample: zero columns). Levenberg–Marquardt
+    from ``c`` stops there too (its gradient is zero to rounding), but spends an SVD per window.
+    """
+    args = (qb, mask)
+    r = inserted_plane_residuals(c, args)
+    cost = 0.5 * jnp.dot(r, r)
+    finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(c))
+    return LMResult(
+        x=c, cost=cost, residuals=r, jac=inserted_plane_jacobian(c, args), iterations=jnp.asarray(0),
+        status=jnp.where(finite, CONVERGED, NONFINITE),
+        cond=jnp.where(jnp.any(mask), jnp.asarray(1.0, qb.dtype), jnp.inf),
+    )
+
+
 @batchable(static_argnames=("max_iter",))
 def fit_hole_windows(win: Windows, geom: PegPlane, rh_ratio: float = 0.97, max_iter: int = 20):
     """Models 3 and 4 with the plane, R and L fixed, on every window (pass 2).
 
     Each window's rim points and bottom centres are put in the face's plane once
-    (:func:`hole_plane_coords`); the LM fits are then :func:`wall_circle_residuals` and
-    :func:`inserted_plane_residuals` (the values of :func:`wall_residuals` and
-    :func:`inserted_residuals`) with closed-form Jacobians.
+    (:func:`hole_plane_coords`); model 3 is then an LM fit of :func:`wall_circle_residuals`
+    (the values of :func:`wall_residuals`) with its closed-form Jacobian, and model 4's
+    :func:`inserted_plane_residuals` (those of :func:`inserted_residuals`), linear in the hole
+    position, is solved in closed form (:func:`_inserted_fit`; ``iterations`` 0, ``cond`` 1).
 
     **Returns:** ``(wall WindowFit with theta=[cu, cv, Rh], inserted WindowFit with theta=[cu, cv])``.
     """
@@ -609,10 +692,7 @@ def fit_hole_windows(win: Windows, geom: PegPlane, rh_ratio: float = 0.97, max_i
             wall_circle_residuals, jnp.stack([cu, cv, geom.R / rh_ratio]), (qa, mask), max_iter=max_iter,
             jac=wall_circle_jacobian,
         )
-        r4 = levenberg_marquardt(
-            inserted_plane_residuals, jnp.stack([cu, cv]), (qb, mask), max_iter=max_iter,
-            jac=inserted_plane_jacobian,
-        )
+        r4 = _inserted_fit(jnp.stack([cu, cv]), qb, mask)
         return r3, _rms(r3.cost, m, 3), r4, _rms(r4.cost, 2 * m, 2)
 
     r3, rms3, r4, rms4 = map_rows(one, (win.p, win.rot, win.mask))  # bounded memory, as the face fit

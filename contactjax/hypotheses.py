@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from . import facefit
-from .estimate import face_jacobian, face_residuals
+from .estimate import face_jacobian, face_jacobian_soa, face_residuals, face_residuals_soa
 from .geometry import angles_from_normal, dot3, normal_from_angles, safe_sqrt
 from .lm import FTOL, GTOL, LAMBDA0, XTOL, _lm_parts, levenberg_marquardt
 from .lockstep import batchable
@@ -90,8 +90,9 @@ def _lm_lanes(x0, lane_args, shared, max_iter: int, first: int, group: int, acti
     iterations together; the unfinished ones are then gathered ``group`` at a time
     and run to ``max_iter``. Each lane applies the same LM iterations as alone, so
     the solutions are those of one loop over all lanes.
-    ``lane_args`` holds each lane's (H, ...) arrays ``(n0, p, rot, mask)``, or ``(n0,
-    mask)`` with ``shared = (p, rot)`` when every lane fits the same samples.
+    ``lane_args`` holds each lane's (H, ...) arrays ``(n0, P, A, mask)``, or ``(n0,
+    mask)`` with ``shared = (P, A)`` when every lane fits the same samples: positions and axes
+    component-major (3, M), as :func:`contactjax.estimate.face_residuals_soa` takes them.
     ``active`` (H,) bool, default all: only these lanes are finished in groups; the
     others stop after the first ``first`` iterations (``first = 0``: they keep ``x0``).
     **Returns:** (H, 5) solutions.
@@ -99,7 +100,7 @@ def _lm_lanes(x0, lane_args, shared, max_iter: int, first: int, group: int, acti
 
     def parts(la, sh):
         args = la[:1] + sh + la[1:] if sh else la
-        return _lm_parts(face_residuals, args, XTOL, FTOL, GTOL, LAMBDA0, "gauss-newton", face_jacobian, None)
+        return _lm_parts(face_residuals_soa, args, XTOL, FTOL, GTOL, LAMBDA0, "gauss-newton", face_jacobian_soa, None)
 
     def run(state, la, sh, until):
         body = parts(la, sh)[1]
@@ -137,9 +138,14 @@ def _grow_lm_lanes(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, 
     group = LM_GROUP if group is None else group
     ones = jnp.ones(p.shape[0], bool)
     a = rot[:, :, 2]
+    # the LM's samples component-major (3, N): the values of face_residuals, loaded faster
+    pT, aT = p.T, a.T
 
     def gaps(th, n):
         return face_residuals(th, (n, p, rot, ones))
+
+    def soa(idx):  # (H, k) sample indices -> P, A (H, 3, k)
+        return jnp.moveaxis(pT[:, idx], 0, 1), jnp.moveaxis(aT[:, idx], 0, 1)
 
     def body(_, th):
         g = jax.vmap(gaps)(th, n0)  # (H, N)
@@ -147,20 +153,20 @@ def _grow_lm_lanes(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, 
         into = -jax.vmap(lambda m: dot3(a, m))(n) > 0.5
         inl = (jnp.abs(g) < k_in * sigma) & valid[None, :] & into
         if n_fit >= p.shape[0]:
-            x = _lm_lanes(th, (n0, inl), (p, rot), max_iter, first, group)
+            x = _lm_lanes(th, (n0, inl), (pT, aT), max_iter, first, group)
         else:
             idx, used = jax.vmap(lambda m: spread_subset(m, n_fit))(inl)
             k = n_fit // 2
             if k < SPLIT_MIN:
-                x = _lm_lanes(th, (n0, p[idx], rot[idx], used), (), max_iter, first, group)
+                x = _lm_lanes(th, (n0, *soa(idx), used), (), max_iter, first, group)
             else:
                 # most hypotheses have at most k inliers, and for them the first k slots of
                 # the subset are the whole of it (spread_subset takes every inlier in order):
                 # they run on k slots; the few with more run on all n_fit, in groups
                 big = jnp.sum(inl, axis=1) > k
-                x = _lm_lanes(th, (n0, p[idx[:, :k]], rot[idx[:, :k]], used[:, :k]), (), max_iter, first,
+                x = _lm_lanes(th, (n0, *soa(idx[:, :k]), used[:, :k]), (), max_iter, first,
                               group, active=~big)
-                x_big = _lm_lanes(th, (n0, p[idx], rot[idx], used), (), max_iter, 0, group, active=big)
+                x_big = _lm_lanes(th, (n0, *soa(idx), used), (), max_iter, 0, group, active=big)
                 x = jnp.where(big[:, None], x_big, x)
         return jnp.where(jnp.all(jnp.isfinite(x), axis=1, keepdims=True), x, th)
 

@@ -200,7 +200,10 @@ def test_lm_lanes_equal_one_loop_over_all_lanes(face_trial, first, group):
     # the problems are mixed: lanes that stop early, lanes that need the second phase,
     # lanes that use the whole budget
     assert np.sum(it <= 15) >= 10 and np.sum(it > 15) >= 10 and np.any(it == 30)
-    x = jax.jit(lambda x0, la: _lm_lanes(x0, la, (), 30, first, group))(x0, lane_args)
+    # _lm_lanes takes the samples component-major (estimate.face_residuals_soa): the same values
+    n0s, p, rot, used = lane_args
+    soa = (n0s, jnp.swapaxes(p, 1, 2), jnp.swapaxes(rot[:, :, :, 2], 1, 2), used)
+    x = jax.jit(lambda x0, la: _lm_lanes(x0, la, (), 30, first, group))(x0, soa)
     np.testing.assert_allclose(np.asarray(x), np.asarray(ref.x), rtol=1e-12, atol=1e-15)
 
 

@@ -42,6 +42,7 @@ from contactjax.lm import (
     condition_number,
     gauss_newton_covariance,
     levenberg_marquardt,
+    solve_pivoted,
     solve_small,
 )
 
@@ -291,6 +292,48 @@ def test_face_jacobian_vs_central_differences():
         assert np.all(J[~mask] == 0.0) and np.all(np.abs(J[mask, 2] + 1.0) == 0.0)
 
 
+def test_face_soa_forms_equal_bit_for_bit():
+    """face_residuals_soa / face_jacobian_soa (samples component-major, what the window fits and
+    the growth run) give exactly face_residuals' / face_jacobian's values, under jit(vmap) over
+    windows as the pipeline runs them, with masked rows; and the window fit from them is the LM
+    of face_residuals with face_jacobian from the same start."""
+    rng = np.random.default_rng(12)
+    ps, rots = [], []
+    for _ in range(16):
+        p, rot, n0 = _face_args(int(rng.integers(100)))
+        ps.append(p)
+        rots.append(rot)
+    p, rot = jnp.asarray(np.stack(ps)), jnp.asarray(np.stack(rots))
+    mask = jnp.asarray(rng.random(p.shape[:2]) > 0.2)
+    n0s = jnp.asarray(np.repeat(n0[None], 16, 0))
+    theta = jnp.asarray([0.03, -0.02, D_FACE, R_TRUE, L_TRUE]) + 0.01 * jnp.asarray(rng.standard_normal((16, 5)))
+
+    def both(th, n, p, rot, m):
+        P, A = E.face_soa(p, rot)
+        soa = (n, P, A, m)
+        aos = (n, p, rot, m)
+        return (E.face_residuals(th, aos), E.face_residuals_soa(th, soa), E.face_jacobian(th, aos),
+                E.face_jacobian_soa(th, soa))
+
+    r, r_soa, J, J_soa = jax.jit(jax.vmap(both))(theta, n0s, p, rot, mask)
+    assert np.array_equal(np.asarray(r), np.asarray(r_soa)) and np.array_equal(np.asarray(J), np.asarray(J_soa))
+    fit, _ = E.fit_face_windows(E.Windows(p=p, rot=rot, mask=mask), max_iter=30)
+    ref = jax.jit(jax.vmap(lambda th, n, p, rot, m: levenberg_marquardt(
+        E.face_residuals, th, (n, p, rot, m), max_iter=30, jac=E.face_jacobian)))
+    # the fit's start: the best of the cone normals, (d, R, L) solved for it
+    def start(p, rot, m):
+        a = jnp.sum(rot[:, :, 2] * m[:, None], axis=0)
+        cands = E._cone_normals(-a / jnp.linalg.norm(a))
+        th, sse = jax.vmap(lambda n: E.face_linear_init(n, p, rot, m))(cands)
+        k = jnp.argmin(jnp.where(jnp.isfinite(sse), sse, jnp.inf))
+        return th[k], cands[k]
+
+    th0, nref = jax.jit(jax.vmap(start))(p, rot, mask)
+    res = ref(th0, nref, p, rot, mask)
+    assert np.array_equal(np.asarray(fit.theta), np.asarray(res.x))
+    assert np.array_equal(np.asarray(fit.iterations), np.asarray(res.iterations))
+
+
 def test_face_jacobian_peg_along_the_normal():
     """At s = sqrt(1 - (n.a)^2) = 0 (peg exactly along the normal; no derivative exists) the
     closed form takes safe_sqrt's zero gradient, as jacfwd does: finite, equal to jacfwd's rows."""
@@ -489,6 +532,27 @@ def test_fit_hole_windows_vs_scipy(seed):
         np.testing.assert_allclose(f4.theta[w], ref4.x, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(float(f4.rms[w]), np.sqrt(2 * ref4.cost / (2 * p.shape[0] - 2)), rtol=1e-6)
         assert float(f4.cond[w]) == pytest.approx(1.0)
+    assert np.all(np.asarray(f4.status) == CONVERGED)
+
+
+def test_inserted_window_fit_closed_form_edge_cases():
+    # model 4 is solved in closed form (the masked mean of the bottom centres' plane
+    # coordinates): one sample gives that sample's coordinates and a condition number of 1;
+    # no sample gives zero columns (cond inf), as the LM's SVD did, and never NaN
+    rng = np.random.default_rng(3)
+    c = _hole_centre_np(0.004, 0.002)
+    p4, rot4 = H.inserted_window(rng, N_FACE, c, L_TRUE, offset=(0.001, -0.002), noise=2e-5, m=9)
+    one = np.zeros(9, bool)
+    one[4] = True
+    win = E.Windows(p=jnp.asarray(np.stack([p4, p4])), rot=jnp.asarray(np.stack([rot4, rot4])),
+                    mask=jnp.asarray(np.stack([one, np.zeros(9, bool)])))
+    _, f4 = E.fit_hole_windows(win, _geom())
+    e1, e2 = (np.asarray(x) for x in tangent_basis(jnp.asarray(N_FACE)))
+    b = p4[4] + L_TRUE * rot4[4, :, 2]
+    np.testing.assert_allclose(f4.theta[0], [b @ e1, b @ e2], rtol=0, atol=1e-15)
+    assert float(f4.cond[0]) == 1.0 and float(f4.rms[0]) == 0.0
+    assert np.isinf(float(f4.cond[1])) and np.all(np.asarray(f4.theta[1]) == 0.0)
+    assert np.all(np.asarray(f4.status) == CONVERGED) and np.all(np.asarray(f4.iterations) == 0)
 
 
 # ---------------------------------------------------------------------------
@@ -827,6 +891,36 @@ def test_solve_small_vs_numpy(p):
     b = rng.normal(size=p)
     x = np.asarray(jax.jit(solve_small)(jnp.asarray(a), jnp.asarray(b)))
     np.testing.assert_allclose(x, np.linalg.solve(a, b), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("p", [1, 2, 3, 5, 9])
+def test_solve_pivoted_vs_numpy(p):
+    # general (non-symmetric) systems, a batch under vmap as the face fit's start runs them;
+    # zero and tiny leading entries need the row exchanges (solve_small's elimination without
+    # them is off by O(1) there), and a rank-deficient matrix gives non-finite output
+    rng = np.random.default_rng(40 + p)
+    a = rng.normal(size=(300, p, p))
+    b = rng.normal(size=(300, p))
+    if p > 1:
+        a[:100, 0, 0] = 0.0
+        a[100:200, 0, 0] = 1e-13
+    if p > 2:  # a singular leading 2x2 block: a zero second pivot without row exchanges
+        a[200:, 1, 1] = a[200:, 1, 0] * a[200:, 0, 1] / a[200:, 0, 0]
+    x = np.asarray(jax.jit(jax.vmap(solve_pivoted))(jnp.asarray(a), jnp.asarray(b)))
+    ref = np.linalg.solve(a, b[..., None])[..., 0]
+    # backward error at rounding level, as LAPACK's (the forward error scales with the condition)
+    resid = np.einsum("bij,bj->bi", a, x) - b
+    scale = np.linalg.norm(a, axis=(1, 2)) * np.linalg.norm(x, axis=1) + np.linalg.norm(b, axis=1)
+    assert np.max(np.linalg.norm(resid, axis=1) / scale) < 1e-14
+    well = np.linalg.cond(a) < 1e6
+    np.testing.assert_allclose(x[well], ref[well], rtol=1e-8, atol=1e-10)
+    if 1 < p <= 8:  # (above 8 both call jnp.linalg.solve)
+        unpivoted = np.asarray(jax.jit(jax.vmap(solve_small))(jnp.asarray(a[:100]), jnp.asarray(b[:100])))
+        assert not np.all(np.isfinite(unpivoted))
+    if p > 1:
+        singular = np.array(a[:1])
+        singular[0, :, 1] = 0.0
+        assert not np.all(np.isfinite(np.asarray(jax.jit(solve_pivoted)(jnp.asarray(singular[0]), jnp.asarray(b[0])))))
 
 
 @pytest.mark.parametrize("case", ["exp", "circle", "rosenbrock"])
