@@ -199,6 +199,16 @@ def face_residuals(theta, args):
     return jnp.where(mask, r, 0.0)
 
 
+def _face_chart(theta, n0):
+    """The unit normal ``n`` of ``theta``'s angles about ``n0`` and its derivatives ``t1``, ``t2``
+    along them (:func:`face_jacobian`'s ``(e_k - n (n.e_k)) / |v|``)."""
+    e1, e2 = tangent_basis(n0)
+    v = n0 + theta[0] * e1 + theta[1] * e2
+    nv = jnp.sqrt(dot3(v, v))
+    n = v / nv
+    return n, (e1 - dot3(n, e1) * n) / nv, (e2 - dot3(n, e2) * n) / nv
+
+
 def face_jacobian(theta: Float[Array, "5"], args) -> Float[Array, "M 5"]:
     """Jacobian of :func:`face_residuals` in closed form (what ``jax.jacfwd`` gives, up to rounding).
 
@@ -211,12 +221,7 @@ def face_jacobian(theta: Float[Array, "5"], args) -> Float[Array, "M 5"]:
     face model costs five tangent passes over every sample per LM iteration.
     """
     n0, p, rot, mask = args
-    e1, e2 = tangent_basis(n0)
-    v = n0 + theta[0] * e1 + theta[1] * e2
-    nv = jnp.sqrt(dot3(v, v))
-    n = v / nv
-    t1 = (e1 - dot3(n, e1) * n) / nv
-    t2 = (e2 - dot3(n, e2) * n) / nv
+    n, t1, t2 = _face_chart(theta, n0)
     a = rot[:, :, 2]
     u = dot3(a, n)
     x = 1.0 - u * u
@@ -252,12 +257,7 @@ def face_jacobian_soa(theta: Float[Array, "5"], args) -> Float[Array, "M 5"]:
     """:func:`face_jacobian` for :func:`face_residuals_soa`'s component-major ``args``
     (the same values, bit for bit)."""
     n0, P, A, mask = args
-    e1, e2 = tangent_basis(n0)
-    v = n0 + theta[0] * e1 + theta[1] * e2
-    nv = jnp.sqrt(dot3(v, v))
-    n = v / nv
-    t1 = (e1 - dot3(n, e1) * n) / nv
-    t2 = (e2 - dot3(n, e2) * n) / nv
+    n, t1, t2 = _face_chart(theta, n0)
 
     def rows(X, y):  # dot3 of every sample's X with the vector y
         return X[0] * y[0] + X[1] * y[1] + X[2] * y[2]

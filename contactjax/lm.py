@@ -78,22 +78,7 @@ def solve_small(a: Float[Array, "P P"], b: Float[Array, " P"]) -> Float[Array, "
     output, which LM treats as a rejected step. Sizes above 8 use
     ``jnp.linalg.solve``.
     """
-    p = a.shape[0]
-    if p > 8:
-        return jnp.linalg.solve(a, b)
-    m = [[a[i, k] for k in range(p)] + [b[i]] for i in range(p)]
-    for k in range(p):
-        inv = 1.0 / m[k][k]
-        for i in range(k + 1, p):
-            f = m[i][k] * inv
-            m[i] = [m[i][c] - f * m[k][c] if c > k else m[i][c] for c in range(p + 1)]
-    x = [None] * p
-    for i in reversed(range(p)):
-        acc = m[i][p]
-        for c in range(i + 1, p):
-            acc = acc - m[i][c] * x[c]
-        x[i] = acc / m[i][i]
-    return jnp.stack(x)
+    return _gauss(a, b, pivot=False)
 
 
 def solve_pivoted(a: Float[Array, "P P"], b: Float[Array, " P"]) -> Float[Array, " P"]:
@@ -108,17 +93,23 @@ def solve_pivoted(a: Float[Array, "P P"], b: Float[Array, " P"]) -> Float[Array,
     singular ``a`` gives non-finite output (as ``jnp.linalg.solve``). Sizes above 8 use
     ``jnp.linalg.solve``.
     """
+    return _gauss(a, b, pivot=True)
+
+
+def _gauss(a, b, pivot: bool):
+    """Gaussian elimination of ``[a | b]`` and back substitution, unrolled (P <= 8), with or without
+    partial pivoting; above 8, ``jnp.linalg.solve``."""
     p = a.shape[0]
     if p > 8:
         return jnp.linalg.solve(a, b)
     m = [[a[i, k] for k in range(p)] + [b[i]] for i in range(p)]
     for k in range(p):
-        # the pivot row: the largest |entry| of column k at or below row k, the first on ties
-        best, piv = jnp.abs(m[k][k]), jnp.asarray(k)
-        for i in range(k + 1, p):
-            take = jnp.abs(m[i][k]) > best
-            best, piv = jnp.where(take, jnp.abs(m[i][k]), best), jnp.where(take, i, piv)
-        if k + 1 < p:
+        if pivot and k + 1 < p:
+            # the pivot row: the largest |entry| of column k at or below row k, the first on ties
+            best, piv = jnp.abs(m[k][k]), jnp.asarray(k)
+            for i in range(k + 1, p):
+                take = jnp.abs(m[i][k]) > best
+                best, piv = jnp.where(take, jnp.abs(m[i][k]), best), jnp.where(take, i, piv)
             row = [m[k][c] for c in range(p + 1)]
             for i in range(k + 1, p):
                 row = [jnp.where(piv == i, m[i][c], row[c]) for c in range(p + 1)]
