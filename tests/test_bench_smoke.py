@@ -102,3 +102,24 @@ def test_bench_results_io_writes_the_same_bytes_as_the_standard_library(tmp_path
     assert all(r["identical"] for r in rep["rows"])
     assert rep["rows"][1]["bytes"] > rep["rows"][0]["bytes"]
     assert capsys.readouterr().out.count("\n| ") == 3
+
+
+def test_bench_batch_runs_the_batch_and_reports_its_rows(tmp_path, capsys):
+    """`benchmarks/bench_batch.py` on two short trials, one process: the warm-up, the plain
+    analyze() loop baseline and the timed `run_batch` (which raises if any trial fails) all run,
+    and the JSON and the table report what was timed. Timings are not checked, only that they
+    are consistent with each other (the headline figures in README come from this script)."""
+    import json
+
+    B = _load("bench_batch")
+    out = tmp_path / "bb.json"
+    assert B.main(["--sizes", "2", "--baseline", "1", "--duration", "8", "--distinct", "1", "--out", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["info"]["trial"] == "8 s at 25 Hz" and rep["info"]["devices"] == 1
+    (row,) = rep["rows"]
+    assert row["trials"] == 2 and "processes" not in row
+    assert row["seconds"] > 0 and row["trials_per_s"] == pytest.approx(2 / row["seconds"])
+    assert row["speedup_vs_loop"] == pytest.approx(rep["baseline_s_per_trial"] / (row["seconds"] / 2))
+    assert rep["compile_s"] >= 0 and rep["baseline_s_per_trial"] > 0
+    text = capsys.readouterr().out
+    assert "| 2 | 1 |" in text and "target 1,000 trials" in text
