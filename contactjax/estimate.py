@@ -28,7 +28,6 @@ from .lm import (
     LMResult,
     condition_number,
     levenberg_marquardt,
-    solve_pivoted,
 )
 
 
@@ -199,16 +198,6 @@ def face_residuals(theta, args):
     return jnp.where(mask, r, 0.0)
 
 
-def _face_chart(theta, n0):
-    """The unit normal ``n`` of ``theta``'s angles about ``n0`` and its derivatives ``t1``, ``t2``
-    along them (:func:`face_jacobian`'s ``(e_k - n (n.e_k)) / |v|``)."""
-    e1, e2 = tangent_basis(n0)
-    v = n0 + theta[0] * e1 + theta[1] * e2
-    nv = jnp.sqrt(dot3(v, v))
-    n = v / nv
-    return n, (e1 - dot3(n, e1) * n) / nv, (e2 - dot3(n, e2) * n) / nv
-
-
 def face_jacobian(theta: Float[Array, "5"], args) -> Float[Array, "M 5"]:
     """Jacobian of :func:`face_residuals` in closed form (what ``jax.jacfwd`` gives, up to rounding).
 
@@ -221,16 +210,25 @@ def face_jacobian(theta: Float[Array, "5"], args) -> Float[Array, "M 5"]:
     face model costs five tangent passes over every sample per LM iteration.
     """
     n0, p, rot, mask = args
-    n, t1, t2 = _face_chart(theta, n0)
     a = rot[:, :, 2]
-    u = dot3(a, n)
+    return _face_jacobian_rows(theta, n0, lambda y: dot3(p, y), lambda y: dot3(a, y), mask)
+
+
+def _face_jacobian_rows(theta, n0, p_dot, a_dot, mask):
+    """:func:`face_jacobian`'s rows, given every sample's position and tool axis dotted with a
+    vector (``p_dot(y)``, ``a_dot(y)``, (M,)): the one formula for both sample layouts."""
+    e1, e2 = tangent_basis(n0)
+    v = n0 + theta[0] * e1 + theta[1] * e2
+    nv = jnp.sqrt(dot3(v, v))
+    n = v / nv
+    t1 = (e1 - dot3(n, e1) * n) / nv
+    t2 = (e2 - dot3(n, e2) * n) / nv
+    u = a_dot(n)
     x = 1.0 - u * u
     pos = x > 1e-30  # safe_sqrt's threshold
     s = jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
     c = theta[4] + theta[3] * jnp.where(pos, u / jnp.where(pos, s, 1.0), 0.0)
-    J = jnp.stack(
-        [dot3(p, t1) + c * dot3(a, t1), dot3(p, t2) + c * dot3(a, t2), -jnp.ones_like(u), -s, u], axis=1
-    )
+    J = jnp.stack([p_dot(t1) + c * a_dot(t1), p_dot(t2) + c * a_dot(t2), -jnp.ones_like(u), -s, u], axis=1)
     return jnp.where(mask[:, None], J, 0.0)
 
 
@@ -257,18 +255,11 @@ def face_jacobian_soa(theta: Float[Array, "5"], args) -> Float[Array, "M 5"]:
     """:func:`face_jacobian` for :func:`face_residuals_soa`'s component-major ``args``
     (the same values, bit for bit)."""
     n0, P, A, mask = args
-    n, t1, t2 = _face_chart(theta, n0)
 
-    def rows(X, y):  # dot3 of every sample's X with the vector y
-        return X[0] * y[0] + X[1] * y[1] + X[2] * y[2]
+    def rows(X):  # every sample's dot3 with a vector y, as dot3(x, y) orders it
+        return lambda y: X[0] * y[0] + X[1] * y[1] + X[2] * y[2]
 
-    u = rows(A, n)
-    x = 1.0 - u * u
-    pos = x > 1e-30  # safe_sqrt's threshold
-    s = jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
-    c = theta[4] + theta[3] * jnp.where(pos, u / jnp.where(pos, s, 1.0), 0.0)
-    J = jnp.stack([rows(P, t1) + c * rows(A, t1), rows(P, t2) + c * rows(A, t2), -jnp.ones_like(u), -s, u], axis=1)
-    return jnp.where(mask[:, None], J, 0.0)
+    return _face_jacobian_rows(theta, n0, rows(P), rows(A), mask)
 
 
 def face_soa(p: Float[Array, "M 3"], rot: Float[Array, "M 3 3"]):
@@ -303,9 +294,7 @@ def _face_linear_init_soa(n, P, A, mask):
     w = mask.astype(X.dtype)
     A = (X * w[:, None]).T @ X + 1e-18 * jnp.eye(3)
     rhs = (X * w[:, None]).T @ y
-    # elementwise and pivoted, as LAPACK's LU: under vmap a LAPACK call per window and
-    # candidate normal was most of the face fit's start
-    sol = solve_pivoted(A, rhs)
+    sol = jnp.linalg.solve(A, rhs)
     res = (X @ sol - y) * w
     L, R, d = sol
     return jnp.stack([0.0, 0.0, d, R, L]), jnp.sum(res * res)

@@ -78,44 +78,11 @@ def solve_small(a: Float[Array, "P P"], b: Float[Array, " P"]) -> Float[Array, "
     output, which LM treats as a rejected step. Sizes above 8 use
     ``jnp.linalg.solve``.
     """
-    return _gauss(a, b, pivot=False)
-
-
-def solve_pivoted(a: Float[Array, "P P"], b: Float[Array, " P"]) -> Float[Array, " P"]:
-    """``a^{-1} b`` by Gaussian elimination with partial pivoting, unrolled over the (static,
-    small) size: what ``jnp.linalg.solve`` (LAPACK's LU with partial pivoting) computes, up to
-    rounding, for any nonsingular ``a``.
-
-    Unlike :func:`solve_small`, the rows are exchanged so that each pivot is the largest
-    remaining entry of its column (the first on ties, as LAPACK's ``idamax``): a matrix with a
-    zero or tiny leading entry is solved as accurately as by LAPACK. Elementwise code, so under
-    ``vmap`` a batch of systems is one fused loop instead of a LAPACK call per system. An exactly
-    singular ``a`` gives non-finite output (as ``jnp.linalg.solve``). Sizes above 8 use
-    ``jnp.linalg.solve``.
-    """
-    return _gauss(a, b, pivot=True)
-
-
-def _gauss(a, b, pivot: bool):
-    """Gaussian elimination of ``[a | b]`` and back substitution, unrolled (P <= 8), with or without
-    partial pivoting; above 8, ``jnp.linalg.solve``."""
     p = a.shape[0]
     if p > 8:
         return jnp.linalg.solve(a, b)
     m = [[a[i, k] for k in range(p)] + [b[i]] for i in range(p)]
     for k in range(p):
-        if pivot and k + 1 < p:
-            # the pivot row: the largest |entry| of column k at or below row k, the first on ties
-            best, piv = jnp.abs(m[k][k]), jnp.asarray(k)
-            for i in range(k + 1, p):
-                take = jnp.abs(m[i][k]) > best
-                best, piv = jnp.where(take, jnp.abs(m[i][k]), best), jnp.where(take, i, piv)
-            row = [m[k][c] for c in range(p + 1)]
-            for i in range(k + 1, p):
-                row = [jnp.where(piv == i, m[i][c], row[c]) for c in range(p + 1)]
-            for i in range(k + 1, p):
-                m[i] = [jnp.where(piv == i, m[k][c], m[i][c]) for c in range(p + 1)]
-            m[k] = row
         inv = 1.0 / m[k][k]
         for i in range(k + 1, p):
             f = m[i][k] * inv

@@ -42,7 +42,6 @@ from contactjax.lm import (
     condition_number,
     gauss_newton_covariance,
     levenberg_marquardt,
-    solve_pivoted,
     solve_small,
 )
 
@@ -891,36 +890,6 @@ def test_solve_small_vs_numpy(p):
     b = rng.normal(size=p)
     x = np.asarray(jax.jit(solve_small)(jnp.asarray(a), jnp.asarray(b)))
     np.testing.assert_allclose(x, np.linalg.solve(a, b), rtol=1e-9, atol=1e-12)
-
-
-@pytest.mark.parametrize("p", [1, 2, 3, 5, 9])
-def test_solve_pivoted_vs_numpy(p):
-    # general (non-symmetric) systems, a batch under vmap as the face fit's start runs them;
-    # zero and tiny leading entries need the row exchanges (solve_small's elimination without
-    # them is off by O(1) there), and a rank-deficient matrix gives non-finite output
-    rng = np.random.default_rng(40 + p)
-    a = rng.normal(size=(300, p, p))
-    b = rng.normal(size=(300, p))
-    if p > 1:
-        a[:100, 0, 0] = 0.0
-        a[100:200, 0, 0] = 1e-13
-    if p > 2:  # a singular leading 2x2 block: a zero second pivot without row exchanges
-        a[200:, 1, 1] = a[200:, 1, 0] * a[200:, 0, 1] / a[200:, 0, 0]
-    x = np.asarray(jax.jit(jax.vmap(solve_pivoted))(jnp.asarray(a), jnp.asarray(b)))
-    ref = np.linalg.solve(a, b[..., None])[..., 0]
-    # backward error at rounding level, as LAPACK's (the forward error scales with the condition)
-    resid = np.einsum("bij,bj->bi", a, x) - b
-    scale = np.linalg.norm(a, axis=(1, 2)) * np.linalg.norm(x, axis=1) + np.linalg.norm(b, axis=1)
-    assert np.max(np.linalg.norm(resid, axis=1) / scale) < 1e-14
-    well = np.linalg.cond(a) < 1e6
-    np.testing.assert_allclose(x[well], ref[well], rtol=1e-8, atol=1e-10)
-    if 1 < p <= 8:  # (above 8 both call jnp.linalg.solve)
-        unpivoted = np.asarray(jax.jit(jax.vmap(solve_small))(jnp.asarray(a[:100]), jnp.asarray(b[:100])))
-        assert not np.all(np.isfinite(unpivoted))
-    if p > 1:
-        singular = np.array(a[:1])
-        singular[0, :, 1] = 0.0
-        assert not np.all(np.isfinite(np.asarray(jax.jit(solve_pivoted)(jnp.asarray(singular[0]), jnp.asarray(b[0])))))
 
 
 @pytest.mark.parametrize("case", ["exp", "circle", "rosenbrock"])
