@@ -4,7 +4,7 @@ Write the single problem, batch it with ``jax.vmap``: under ``vmap`` the
 ``while_loop`` runs until the slowest lane stops and finished lanes keep their
 state, so every lane has its own damping and iteration count. Jacobians come
 from ``jax.jacfwd`` unless the caller gives one in closed form; the condition number is that of the column-normalised
-Jacobian from its SVD (invariant to the parameters' units).
+Jacobian's singular values (invariant to the parameters' units).
 """
 
 from __future__ import annotations
@@ -47,26 +47,127 @@ class LMResult(eqx.Module):
     cond: Float[Array, ""]
 
 
+#: most columns for which :func:`condition_number` takes the singular values of a
+#: window-sized Jacobian (at most 512 rows) from :func:`jacobi_singular_values`; its sweeps
+JACOBI_MAX_P, JACOBI_SWEEPS = 8, 6
+
+
 def condition_number(jac: Float[Array, "M P"]) -> Float[Array, ""]:
     """Condition number (largest / smallest singular value) of ``jac`` with unit-norm columns.
 
-    A zero column or a rank-deficient Jacobian gives ``inf``.
+    A zero column or a rank-deficient Jacobian gives ``inf``. The singular values come
+    from :func:`jacobi_singular_values` for window-sized Jacobians (at most 512 rows
+    and ``JACOBI_MAX_P`` columns), else from LAPACK's SVD (after a QR when tall).
     """
+    m, p = jac.shape
     norms = jnp.linalg.norm(jac, axis=0)
     ok = norms > 0
     js = jac / jnp.where(ok, norms, 1.0)
     # tall Jacobians (pooled fits) go through QR first: the singular values of the small
     # (P, P) factor are those of ``js``, and LAPACK's SVD of a tall (M, P) matrix takes
     # M x M scratch space on the CPU (60 GB for the pooled fit of a 2e5-sample trial).
-    # Window-sized problems keep the plain SVD: batched QR under vmap coincided with XLA
-    # CPU executions that never completed (see benchmarks/README.md).
-    r = jnp.linalg.qr(js, mode="r") if jac.shape[0] > 512 else js
-    s = jnp.linalg.svd(r, compute_uv=False)
-    smin = s[-1]
-    # fewer rows than columns: the missing singular values are zero
-    full_rank_shape = jac.shape[0] >= jac.shape[1]
-    good = full_rank_shape & jnp.all(ok) & (smin > s[0] * 1e-15) & jnp.all(jnp.isfinite(s))
-    return jnp.where(good, s[0] / jnp.where(good, smin, 1.0), jnp.inf)
+    # Window-sized problems skip LAPACK: under vmap on the CPU it is a loop of tiny calls
+    # (~20 % of the face window fits), and batched QR coincided with XLA CPU executions
+    # that never completed (see benchmarks/README.md).
+    if m > 512:
+        s = jnp.linalg.svd(jnp.linalg.qr(js, mode="r"), compute_uv=False)
+    elif p <= JACOBI_MAX_P:
+        s = jacobi_singular_values(js)
+    else:
+        s = jnp.linalg.svd(js, compute_uv=False)
+    return _cond_from(jnp.max(s), jnp.min(s), jnp.all(ok) & jnp.all(jnp.isfinite(s)), m >= p)
+
+
+def condition_numbers(jac: Float[Array, "B M P"]) -> Float[Array, " B"]:
+    """:func:`condition_number` of each of ``B`` window-sized Jacobians (M <= 512,
+    P <= ``JACOBI_MAX_P``), the problems in SIMD lanes.
+
+    The same arithmetic as ``vmap(condition_number)``, laid out problem-last: under
+    ``vmap`` every elementwise step of :func:`jacobi_singular_values` works on rows of
+    P or M numbers, here on rows of B. The values agree with ``vmap(condition_number)``
+    to rounding.
+    """
+    _, m, p = jac.shape
+    if m > 512 or p > JACOBI_MAX_P:
+        raise ValueError(f"condition_numbers: window-sized Jacobians only, got shape {jac.shape}")
+    jt = jnp.moveaxis(jac, 0, -1)  # (M, P, B)
+    norms = jnp.sqrt(jnp.sum(jt * jt, axis=0))  # (P, B)
+    ok = norms > 0
+    jt = jt / jnp.where(ok, norms, 1.0)
+    s = jnp.stack(_singular_values_cols([jt[:, i] for i in range(p)], JACOBI_SWEEPS))  # (P, B)
+    good = jnp.all(ok, axis=0) & jnp.all(jnp.isfinite(s), axis=0)
+    return _cond_from(jnp.max(s, axis=0), jnp.min(s, axis=0), good, m >= p)
+
+
+def _cond_from(smax, smin, good, full_rank_shape: bool):
+    """``smax / smin``, or ``inf`` unless ``good`` and ``smin > 1e-15 smax`` (and, with fewer
+    rows than columns, always: the missing singular values are zero)."""
+    good = full_rank_shape & good & (smin > smax * 1e-15)
+    return jnp.where(good, smax / jnp.where(good, smin, 1.0), jnp.inf)
+
+
+def jacobi_singular_values(a: Float[Array, "M P"], sweeps: int = JACOBI_SWEEPS) -> Float[Array, " P"]:
+    """Singular values of a small ``a``, unordered: Householder's triangular factor (when
+    ``M > P``), then one-sided (Hestenes) Jacobi.
+
+    Each sweep rotates every pair of columns to be orthogonal; the singular values
+    are then the columns' norms. Elementwise code over the (static, small) number
+    of columns, so it vectorises where a LAPACK SVD is one call per problem.
+    Convergence is quadratic: for up to 8 columns of a matrix with unit-norm
+    columns, 6 sweeps agree with LAPACK's SVD to ``eps * cond`` relative (the
+    rounding of either; tested in ``tests/test_lm.py``). Non-finite input gives
+    non-finite output.
+    """
+    return jnp.stack(_singular_values_cols([a[:, i] for i in range(a.shape[1])], sweeps))
+
+
+def householder_r(a: Float[Array, "M P"]) -> Float[Array, "P P"]:
+    """The (P, P) triangular factor ``R`` of ``a = Q R`` (M >= P) by Householder reflections,
+    elementwise (its singular values are ``a``'s; the rows' signs are not normalised)."""
+    return jnp.stack(_householder_cols([a[:, i] for i in range(a.shape[1])]), axis=1)
+
+
+def _householder_cols(cols):
+    """:func:`householder_r` on the columns, each (M, ...) with any trailing batch shape."""
+    m, p = cols[0].shape[0], len(cols)
+    below = (jnp.arange(m) >= jnp.arange(p)[:, None]).reshape((p, m) + (1,) * (cols[0].ndim - 1))
+    cols = list(cols)
+    for k in range(p):
+        x = jnp.where(below[k], cols[k], 0.0)
+        norm = jnp.sqrt(jnp.sum(x * x, axis=0))
+        alpha = jnp.where(x[k] >= 0, -norm, norm)
+        v = x.at[k].add(-alpha)
+        vv = jnp.sum(v * v, axis=0)
+        beta = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
+        for j in range(k, p):
+            cols[j] = cols[j] - v * (beta * jnp.sum(v * cols[j], axis=0))
+    return [c[:p] for c in cols]
+
+
+def _singular_values_cols(cols, sweeps: int):
+    """:func:`jacobi_singular_values` on the columns, each (M, ...) with any trailing batch shape."""
+    p = len(cols)
+    if cols[0].shape[0] > p:
+        cols = _householder_cols(cols)
+    pairs = [(i, j) for i in range(p) for j in range(i + 1, p)]
+
+    def sweep(_, cols):
+        cols = list(cols)
+        for i, j in pairs:
+            x, y = cols[i], cols[j]
+            al, be, ga = (jnp.sum(u * w, axis=0) for u, w in ((x, x), (y, y), (x, y)))
+            rotate = ga != 0
+            zeta = (be - al) / (2.0 * jnp.where(rotate, ga, 1.0))
+            # the smaller root of t^2 + 2 zeta t - 1 = 0: the rotation by at most 45 degrees
+            t = jnp.where(zeta == 0, 1.0, jnp.sign(zeta) / (jnp.abs(zeta) + jnp.sqrt(1.0 + zeta * zeta)))
+            t = jnp.where(rotate, t, 0.0)
+            c = 1.0 / jnp.sqrt(1.0 + t * t)
+            sn = c * t
+            cols[i], cols[j] = c * x - sn * y, sn * x + c * y
+        return tuple(cols)
+
+    cols = jax.lax.fori_loop(0, sweeps, sweep, tuple(cols))
+    return [jnp.sqrt(jnp.sum(c * c, axis=0)) for c in cols]
 
 
 def solve_small(a: Float[Array, "P P"], b: Float[Array, " P"]) -> Float[Array, " P"]:

@@ -40,7 +40,10 @@ from contactjax.lm import (
     NONFINITE,
     STALLED,
     condition_number,
+    condition_numbers,
     gauss_newton_covariance,
+    householder_r,
+    jacobi_singular_values,
     levenberg_marquardt,
     solve_small,
 )
@@ -606,6 +609,60 @@ def test_condition_number_vs_numpy():
     assert np.isfinite(c) and c == pytest.approx(np.linalg.cond(J / np.linalg.norm(J, axis=0)), rel=1e-6)
 
 
+def test_jacobi_singular_values_vs_lapack_across_conditioning():
+    """The window path of condition_number (Householder R, then one-sided Jacobi) against
+    numpy's LAPACK SVD, on matrices of known singular values with cond 1 .. 1e12 and
+    column scales 1e-1 .. 1e1, under jit(vmap) as the window fits run it. Both are
+    backward stable, so cond agrees to a few eps * cond; singular values to eps * s_max.
+    Fails with too few sweeps (4 sweeps are off by up to ~1e-9) or a wrong rotation."""
+    rng = np.random.default_rng(21)
+    for m, p in ((21, 5), (6, 5), (12, 3), (5, 5), (9, 1), (30, 8)):
+        mats, refs = [], []
+        for logk in np.linspace(0, 12, 13):
+            u, _ = np.linalg.qr(rng.standard_normal((m, p)))
+            v, _ = np.linalg.qr(rng.standard_normal((p, p)))
+            a = (u * np.geomspace(1, 10.0 ** -logk, p)) @ v.T * rng.uniform(0.1, 10, p)
+            mats.append(a)
+            refs.append(a / np.linalg.norm(a, axis=0))
+        ref = np.array([np.linalg.cond(r) for r in refs])
+        # per problem under vmap (the LM's finish), and the problems in lanes (the window fits)
+        for cond in (jax.vmap(condition_number), condition_numbers):
+            got = np.asarray(jax.jit(cond)(jnp.asarray(np.stack(mats))))
+            assert np.all(np.abs(got / ref - 1) <= 16 * np.finfo(float).eps * ref), (m, p, got / ref - 1)
+        sv = np.sort(np.asarray(jax.vmap(jacobi_singular_values)(jnp.asarray(np.stack(refs)))), axis=1)[:, ::-1]
+        sv_ref = np.stack([np.linalg.svd(r, compute_uv=False) for r in refs])
+        np.testing.assert_allclose(sv, sv_ref, rtol=0, atol=16 * np.finfo(float).eps * np.sqrt(p))
+        # the triangular factor: a's Gram matrix, and zeros below the diagonal
+        r = np.asarray(householder_r(jnp.asarray(mats[3]))) if m >= p else None
+        if r is not None:
+            np.testing.assert_allclose(r.T @ r, mats[3].T @ mats[3], rtol=1e-12, atol=1e-12 * np.abs(mats[3]).max() ** 2)
+            assert np.all(np.tril(r, -1) == 0) or np.abs(np.tril(r, -1)).max() < 1e-14
+    # the sweeps do the work: two leave the columns far from orthogonal
+    a = rng.standard_normal((21, 5))
+    a /= np.linalg.norm(a, axis=0)
+    few = np.sort(np.asarray(jacobi_singular_values(jnp.asarray(a), 2)))[::-1]
+    assert np.max(np.abs(few - np.linalg.svd(a, compute_uv=False))) > 1e-6
+
+
+def test_condition_numbers_lanes_edge_cases():
+    """The lanes form gives inf where condition_number does: a zero column, a rank-deficient
+    matrix, a NaN entry, fewer rows than columns; and refuses matrices it is not for."""
+    rng = np.random.default_rng(22)
+    good = rng.normal(size=(12, 4))
+    zero = good.copy()
+    zero[:, 1] = 0.0
+    dep = good.copy()
+    dep[:, 3] = 2.0 * dep[:, 0] - 0.5 * dep[:, 2]
+    nan = good.copy()
+    nan[4, 2] = np.nan
+    got = np.asarray(condition_numbers(jnp.asarray(np.stack([good, zero, dep, nan]))))
+    assert got[0] == pytest.approx(np.linalg.cond(good / np.linalg.norm(good, axis=0)), rel=1e-12)
+    assert np.all(got[1:] == np.inf)
+    assert np.all(np.asarray(condition_numbers(jnp.asarray(rng.normal(size=(3, 2, 4))))) == np.inf)
+    with pytest.raises(ValueError, match="window-sized"):
+        condition_numbers(jnp.zeros((2, 600, 3)))
+
+
 def test_condition_number_rank_deficient_is_inf():
     rng = np.random.default_rng(13)
     J = rng.normal(size=(20, 4))
@@ -875,6 +932,34 @@ def test_fit_face_windows_constant_tilt_is_ill_conditioned(face_batch):
     # no NaN, whatever the conditioning
     assert np.all(np.isfinite(np.asarray(fit.theta)))
     assert int(fit.status[N_WIN]) != NONFINITE
+
+
+def test_fit_face_windows_cond_is_numpys_at_the_solution(face_batch):
+    """The window fits' condition numbers (the windows in lanes, lm.condition_numbers) are
+    numpy's of each window's own column-normalised Jacobian at its solution, padding included."""
+    win = _FACE_WIN["win"]
+    fit = face_batch[2]
+    for w in range(N_WIN + 1):
+        _, n0, _ = E.fit_face_window(win.p[w], win.rot[w], win.mask[w])  # the window's chart
+        J = np.asarray(E.face_jacobian(fit.theta[w], (n0, win.p[w], win.rot[w], win.mask[w])))
+        assert np.all(J[M_WIN:] == 0)
+        ref = np.linalg.cond(J / np.linalg.norm(J, axis=0))
+        if ref > 1e15:  # rank deficient to rounding (the constant-tilt window): inf
+            assert float(fit.cond[w]) == np.inf, w
+        else:
+            assert float(fit.cond[w]) == pytest.approx(ref, rel=1e-8), w
+
+
+def test_fit_hole_windows_cond_is_numpys_at_the_solution():
+    rng = np.random.default_rng(31)
+    c = _hole_centre_np(0.011, -0.004)
+    ps, rots = zip(*(H.wall_window(rng, N_FACE, c, R_TRUE, L_TRUE, 1.02 * R_TRUE, noise=2e-5) for _ in range(3)))
+    win = E.Windows(p=jnp.asarray(np.stack(ps)), rot=jnp.asarray(np.stack(rots)), mask=jnp.ones((3, ps[0].shape[0]), bool))
+    f3, _ = E.fit_hole_windows(win, _geom(), rh_ratio=0.97, max_iter=50)
+    for w in range(3):
+        qa, _ = E.hole_plane_coords(_geom(), win.p[w], win.rot[w])
+        J = np.asarray(E.wall_circle_jacobian(f3.theta[w], (qa, win.mask[w])))
+        assert float(f3.cond[w]) == pytest.approx(np.linalg.cond(J / np.linalg.norm(J, axis=0)), rel=1e-8), w
 
 
 # ---------------------------------------------------------------------------
