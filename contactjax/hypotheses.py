@@ -141,8 +141,8 @@ def _grow_lm_lanes(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, 
     # the LM's samples component-major (3, N): the values of face_residuals, loaded faster
     pT, aT = p.T, a.T
 
-    def gaps(th, n):
-        return face_residuals(th, (n, p, rot, ones))
+    def gaps(th, n):  # face_residuals at every sample, from the component-major samples
+        return face_residuals_soa(th, (n, pT, aT, ones))
 
     def soa(idx):  # (H, k) sample indices -> P, A (H, 3, k)
         return jnp.moveaxis(pT[:, idx], 0, 1), jnp.moveaxis(aT[:, idx], 0, 1)
@@ -150,7 +150,7 @@ def _grow_lm_lanes(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, 
     def body(_, th):
         g = jax.vmap(gaps)(th, n0)  # (H, N)
         n = jax.vmap(normal_from_angles)(th[:, :2], n0)
-        into = -jax.vmap(lambda m: dot3(a, m))(n) > 0.5
+        into = -jax.vmap(lambda m: aT[0] * m[0] + aT[1] * m[1] + aT[2] * m[2])(n) > 0.5  # dot3(a, m)
         inl = (jnp.abs(g) < k_in * sigma) & valid[None, :] & into
         if n_fit >= p.shape[0]:
             x = _lm_lanes(th, (n0, inl), (pT, aT), max_iter, first, group)
