@@ -787,7 +787,7 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
     ok3 = (cond3 < cfg.cond_max) & np.isfinite(rms3) & (th3[:, 2] > 0.999 * R) & (th3[:, 2] < R / 0.85)
     z3 = np.where(ok3, np.log(np.maximum(rms3, 1e-12) / sigma), np.inf)
     e3 = sliding_min(z3, half)
-    c_prior = np.asarray(hole_centre(geom, 0.0, 0.0))
+    c_prior = np.asarray(_hole_centre(geom, 0.0, 0.0))
     g2, _, tl = (np.asarray(v) for v in _sample_features(
         P_, R_, geom.n, geom.d, geom.R, geom.L, c_prior, R / cfg.rh_ratio))
     obs = np.stack([np.arcsinh(g2 / (4 * sigma)), np.where(np.isfinite(e3), e3, 0.0), _tilt_feature(tl)], axis=1)
@@ -1055,9 +1055,15 @@ def _rank_planes(p, a, valid, thg, g, normals, sigma0, keep):
     return ranked
 
 
+#: compiled forms of two small functions that analyze calls on the host: run op by op,
+#: each of their dozen operations is dispatched on its own (~1 ms a call, against 20 us)
+_tangent_basis = jax.jit(tangent_basis)
+_hole_centre = jax.jit(hole_centre)
+
+
 def _initial_hole(poses, geom, inhole, cfg):
     """Initial (cu, cv, Rh): hole centre from the bottom centres of samples below the face."""
-    e1, e2 = (np.asarray(v) for v in tangent_basis(geom.n))
+    e1, e2 = (np.asarray(v) for v in _tangent_basis(geom.n))
     n = np.asarray(geom.n)
     if inhole.sum() >= 1:
         b = poses.p[inhole] + float(geom.L) * poses.rot[inhole, :, 2]
