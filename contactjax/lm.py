@@ -79,17 +79,17 @@ def condition_number(jac: Float[Array, "M P"]) -> Float[Array, ""]:
 
 
 def condition_numbers(jac: Float[Array, "B M P"]) -> Float[Array, " B"]:
-    """:func:`condition_number` of each of ``B`` window-sized Jacobians (M <= 512,
-    P <= ``JACOBI_MAX_P``), the problems in SIMD lanes.
+    """:func:`condition_number` of each of ``B`` Jacobians, the problems in SIMD lanes.
 
-    The same arithmetic as ``vmap(condition_number)``, laid out problem-last: under
-    ``vmap`` every elementwise step of :func:`jacobi_singular_values` works on rows of
-    P or M numbers, here on rows of B. The values agree with ``vmap(condition_number)``
-    to rounding.
+    For ``P <= JACOBI_MAX_P`` columns (any number of rows) the singular values come from
+    :func:`jacobi_singular_values`'s arithmetic laid out problem-last: under ``vmap``
+    its every elementwise step works on rows of P or M numbers, here on rows of B. The
+    values agree with ``vmap(condition_number)`` to rounding. Wider Jacobians are
+    ``vmap(condition_number)``.
     """
     _, m, p = jac.shape
-    if m > 512 or p > JACOBI_MAX_P:
-        raise ValueError(f"condition_numbers: window-sized Jacobians only, got shape {jac.shape}")
+    if p > JACOBI_MAX_P:
+        return jax.vmap(condition_number)(jac)
     jt = jnp.moveaxis(jac, 0, -1)  # (M, P, B)
     norms = jnp.sqrt(jnp.sum(jt * jt, axis=0))  # (P, B)
     ok = norms > 0

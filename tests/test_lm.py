@@ -646,7 +646,8 @@ def test_jacobi_singular_values_vs_lapack_across_conditioning():
 
 def test_condition_numbers_lanes_edge_cases():
     """The lanes form gives inf where condition_number does: a zero column, a rank-deficient
-    matrix, a NaN entry, fewer rows than columns; and refuses matrices it is not for."""
+    matrix, a NaN entry, fewer rows than columns; long windows (more rows than the single
+    form's Jacobi path takes) and wide Jacobians agree with it too."""
     rng = np.random.default_rng(22)
     good = rng.normal(size=(12, 4))
     zero = good.copy()
@@ -659,8 +660,11 @@ def test_condition_numbers_lanes_edge_cases():
     assert got[0] == pytest.approx(np.linalg.cond(good / np.linalg.norm(good, axis=0)), rel=1e-12)
     assert np.all(got[1:] == np.inf)
     assert np.all(np.asarray(condition_numbers(jnp.asarray(rng.normal(size=(3, 2, 4))))) == np.inf)
-    with pytest.raises(ValueError, match="window-sized"):
-        condition_numbers(jnp.zeros((2, 600, 3)))
+    for shape in ((3, 700, 4), (3, 30, 10)):  # 700 rows: QR + LAPACK in the single form
+        mats = rng.normal(size=shape) * 10.0 ** rng.uniform(-3, 3, size=shape[2])
+        ref = [np.linalg.cond(a / np.linalg.norm(a, axis=0)) for a in mats]
+        np.testing.assert_allclose(np.asarray(condition_numbers(jnp.asarray(mats))), ref, rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(jax.vmap(condition_number)(jnp.asarray(mats))), ref, rtol=1e-12)
 
 
 def test_condition_number_rank_deficient_is_inf():
