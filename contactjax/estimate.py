@@ -17,7 +17,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import contacts, facefit
-from .chunking import ROW_CHUNK, map_blocks
+from .chunking import map_rows
 from .lockstep import batchable
 from .geometry import dot3, normal_from_angles, safe_sqrt, tangent_basis
 from .io import Trial
@@ -27,7 +27,6 @@ from .lm import (
     NONFINITE,
     LMResult,
     condition_number,
-    condition_numbers,
     levenberg_marquardt,
 )
 
@@ -503,12 +502,6 @@ def _fit_face_varpro_batch(p, rot, mask):
     return res, out["n"], _rms(out["cost"], m, 5)
 
 
-def _lanes_cond(res: LMResult) -> LMResult:
-    """A batch of window fits with ``cond`` from :func:`~contactjax.lm.condition_numbers`
-    (the windows in SIMD lanes; the per-window one under ``vmap`` is then never computed)."""
-    return eqx.tree_at(lambda r: r.cond, res, condition_numbers(res.jac))
-
-
 @batchable(static_argnames=("max_iter", "method"))
 def fit_face_windows(win: Windows, max_iter: int = 30, method: str = "lm5"):
     """Model 2 with free plane/R/L on every window (pass 1).
@@ -531,11 +524,9 @@ def fit_face_windows(win: Windows, max_iter: int = 30, method: str = "lm5"):
         return fit, normals
     # chunks of ROW_CHUNK windows: a long trial's fits would hold every lane's LM
     # intermediates at once (~25 kB a window: 1.3 GB for 50,000)
-    def block(p, r, m):
-        res, n0, rms = jax.vmap(lambda p, r, m: fit_face_window(p, r, m, max_iter, method))(p, r, m)
-        return _lanes_cond(res), n0, rms
-
-    res, n0, rms = map_blocks(block, (win.p, win.rot, win.mask), ROW_CHUNK)
+    res, n0, rms = map_rows(
+        lambda p, r, m: fit_face_window(p, r, m, max_iter, method), (win.p, win.rot, win.mask)
+    )
     normals = jax.vmap(normal_from_angles)(res.x[:, :2], n0)
     fit = WindowFit(theta=res.x, rms=rms, cond=res.cond, status=res.status, iterations=res.iterations)
     return fit, normals
@@ -693,11 +684,7 @@ def fit_hole_windows(win: Windows, geom: PegPlane, rh_ratio: float = 0.97, max_i
         r4 = _inserted_fit(jnp.stack([cu, cv]), qb, mask)
         return r3, _rms(r3.cost, m, 3), r4, _rms(r4.cost, 2 * m, 2)
 
-    def block(p, rot, mask):
-        r3, rms3, r4, rms4 = jax.vmap(one)(p, rot, mask)
-        return _lanes_cond(r3), rms3, r4, rms4
-
-    r3, rms3, r4, rms4 = map_blocks(block, (win.p, win.rot, win.mask), ROW_CHUNK)  # bounded memory
+    r3, rms3, r4, rms4 = map_rows(one, (win.p, win.rot, win.mask))  # bounded memory, as the face fit
     f3 = WindowFit(theta=r3.x, rms=rms3, cond=r3.cond, status=r3.status, iterations=r3.iterations)
     f4 = WindowFit(theta=r4.x, rms=rms4, cond=r4.cond, status=r4.status, iterations=r4.iterations)
     return f3, f4

@@ -68,7 +68,10 @@ def condition_number(jac: Float[Array, "M P"]) -> Float[Array, ""]:
     # M x M scratch space on the CPU (60 GB for the pooled fit of a 2e5-sample trial).
     # Window-sized problems skip LAPACK: under vmap on the CPU it is a loop of tiny calls
     # (~20 % of the face window fits), and batched QR coincided with XLA CPU executions
-    # that never completed (see benchmarks/README.md).
+    # that never completed (see benchmarks/README.md). The same arithmetic with the windows
+    # laid out problem-last ran faster still (3.0 against 4.9 ms for a trial's face windows)
+    # but rounded differently with one thread than with two (XLA splits large loops across
+    # its threads), so a batch's result files depended on how many processes ran it.
     if m > 512:
         s = jnp.linalg.svd(jnp.linalg.qr(js, mode="r"), compute_uv=False)
     elif p <= JACOBI_MAX_P:
@@ -76,27 +79,6 @@ def condition_number(jac: Float[Array, "M P"]) -> Float[Array, ""]:
     else:
         s = jnp.linalg.svd(js, compute_uv=False)
     return _cond_from(jnp.max(s), jnp.min(s), jnp.all(ok) & jnp.all(jnp.isfinite(s)), m >= p)
-
-
-def condition_numbers(jac: Float[Array, "B M P"]) -> Float[Array, " B"]:
-    """:func:`condition_number` of each of ``B`` Jacobians, the problems in SIMD lanes.
-
-    For ``P <= JACOBI_MAX_P`` columns (any number of rows) the singular values come from
-    :func:`jacobi_singular_values`'s arithmetic laid out problem-last: under ``vmap``
-    its every elementwise step works on rows of P or M numbers, here on rows of B. The
-    values agree with ``vmap(condition_number)`` to rounding. Wider Jacobians are
-    ``vmap(condition_number)``.
-    """
-    _, m, p = jac.shape
-    if p > JACOBI_MAX_P:
-        return jax.vmap(condition_number)(jac)
-    jt = jnp.moveaxis(jac, 0, -1)  # (M, P, B)
-    norms = jnp.sqrt(jnp.sum(jt * jt, axis=0))  # (P, B)
-    ok = norms > 0
-    jt = jt / jnp.where(ok, norms, 1.0)
-    s = jnp.stack(_singular_values_cols([jt[:, i] for i in range(p)], JACOBI_SWEEPS))  # (P, B)
-    good = jnp.all(ok, axis=0) & jnp.all(jnp.isfinite(s), axis=0)
-    return _cond_from(jnp.max(s, axis=0), jnp.min(s, axis=0), good, m >= p)
 
 
 def _cond_from(smax, smin, good, full_rank_shape: bool):
@@ -128,7 +110,7 @@ def householder_r(a: Float[Array, "M P"]) -> Float[Array, "P P"]:
 
 
 def _householder_cols(cols):
-    """:func:`householder_r` on the columns, each (M, ...) with any trailing batch shape."""
+    """:func:`householder_r` on the columns (each (M,), or (M, ...) with a trailing batch shape)."""
     m, p = cols[0].shape[0], len(cols)
     below = (jnp.arange(m) >= jnp.arange(p)[:, None]).reshape((p, m) + (1,) * (cols[0].ndim - 1))
     cols = list(cols)
@@ -145,7 +127,7 @@ def _householder_cols(cols):
 
 
 def _singular_values_cols(cols, sweeps: int):
-    """:func:`jacobi_singular_values` on the columns, each (M, ...) with any trailing batch shape."""
+    """:func:`jacobi_singular_values` on the columns (each (M,), or (M, ...) with a trailing batch shape)."""
     p = len(cols)
     if cols[0].shape[0] > p:
         cols = _householder_cols(cols)

@@ -40,7 +40,6 @@ from contactjax.lm import (
     NONFINITE,
     STALLED,
     condition_number,
-    condition_numbers,
     gauss_newton_covariance,
     householder_r,
     jacobi_singular_values,
@@ -625,10 +624,8 @@ def test_jacobi_singular_values_vs_lapack_across_conditioning():
             mats.append(a)
             refs.append(a / np.linalg.norm(a, axis=0))
         ref = np.array([np.linalg.cond(r) for r in refs])
-        # per problem under vmap (the LM's finish), and the problems in lanes (the window fits)
-        for cond in (jax.vmap(condition_number), condition_numbers):
-            got = np.asarray(jax.jit(cond)(jnp.asarray(np.stack(mats))))
-            assert np.all(np.abs(got / ref - 1) <= 16 * np.finfo(float).eps * ref), (m, p, got / ref - 1)
+        got = np.asarray(jax.jit(jax.vmap(condition_number))(jnp.asarray(np.stack(mats))))
+        assert np.all(np.abs(got / ref - 1) <= 16 * np.finfo(float).eps * ref), (m, p, got / ref - 1)
         sv = np.sort(np.asarray(jax.vmap(jacobi_singular_values)(jnp.asarray(np.stack(refs)))), axis=1)[:, ::-1]
         sv_ref = np.stack([np.linalg.svd(r, compute_uv=False) for r in refs])
         np.testing.assert_allclose(sv, sv_ref, rtol=0, atol=16 * np.finfo(float).eps * np.sqrt(p))
@@ -644,10 +641,10 @@ def test_jacobi_singular_values_vs_lapack_across_conditioning():
     assert np.max(np.abs(few - np.linalg.svd(a, compute_uv=False))) > 1e-6
 
 
-def test_condition_numbers_lanes_edge_cases():
-    """The lanes form gives inf where condition_number does: a zero column, a rank-deficient
-    matrix, a NaN entry, fewer rows than columns; long windows (more rows than the single
-    form's Jacobi path takes) and wide Jacobians agree with it too."""
+def test_condition_number_edge_cases_on_each_path():
+    """inf for a zero column, a rank-deficient matrix, a NaN entry, fewer rows than columns,
+    under vmap (the window path); numpy's value on the QR (> 512 rows) and the plain SVD
+    (> 8 columns) paths."""
     rng = np.random.default_rng(22)
     good = rng.normal(size=(12, 4))
     zero = good.copy()
@@ -656,14 +653,13 @@ def test_condition_numbers_lanes_edge_cases():
     dep[:, 3] = 2.0 * dep[:, 0] - 0.5 * dep[:, 2]
     nan = good.copy()
     nan[4, 2] = np.nan
-    got = np.asarray(condition_numbers(jnp.asarray(np.stack([good, zero, dep, nan]))))
+    got = np.asarray(jax.vmap(condition_number)(jnp.asarray(np.stack([good, zero, dep, nan]))))
     assert got[0] == pytest.approx(np.linalg.cond(good / np.linalg.norm(good, axis=0)), rel=1e-12)
     assert np.all(got[1:] == np.inf)
-    assert np.all(np.asarray(condition_numbers(jnp.asarray(rng.normal(size=(3, 2, 4))))) == np.inf)
-    for shape in ((3, 700, 4), (3, 30, 10)):  # 700 rows: QR + LAPACK in the single form
+    assert np.all(np.asarray(jax.vmap(condition_number)(jnp.asarray(rng.normal(size=(3, 2, 4))))) == np.inf)
+    for shape in ((2, 700, 4), (2, 30, 10)):
         mats = rng.normal(size=shape) * 10.0 ** rng.uniform(-3, 3, size=shape[2])
         ref = [np.linalg.cond(a / np.linalg.norm(a, axis=0)) for a in mats]
-        np.testing.assert_allclose(np.asarray(condition_numbers(jnp.asarray(mats))), ref, rtol=1e-12)
         np.testing.assert_allclose(np.asarray(jax.vmap(condition_number)(jnp.asarray(mats))), ref, rtol=1e-12)
 
 
@@ -939,7 +935,7 @@ def test_fit_face_windows_constant_tilt_is_ill_conditioned(face_batch):
 
 
 def test_fit_face_windows_cond_is_numpys_at_the_solution(face_batch):
-    """The window fits' condition numbers (the windows in lanes, lm.condition_numbers) are
+    """The window fits' condition numbers (lm.condition_number's Jacobi path under vmap) are
     numpy's of each window's own column-normalised Jacobian at its solution, padding included."""
     win = _FACE_WIN["win"]
     fit = face_batch[2]
