@@ -78,13 +78,9 @@ def condition_number(jac: Float[Array, "M P"]) -> Float[Array, ""]:
         s = jacobi_singular_values(js)
     else:
         s = jnp.linalg.svd(js, compute_uv=False)
-    return _cond_from(jnp.max(s), jnp.min(s), jnp.all(ok) & jnp.all(jnp.isfinite(s)), m >= p)
-
-
-def _cond_from(smax, smin, good, full_rank_shape: bool):
-    """``smax / smin``, or ``inf`` unless ``good`` and ``smin > 1e-15 smax`` (and, with fewer
-    rows than columns, always: the missing singular values are zero)."""
-    good = full_rank_shape & good & (smin > smax * 1e-15)
+    smax, smin = jnp.max(s), jnp.min(s)
+    # fewer rows than columns: the missing singular values are zero
+    good = (m >= p) & jnp.all(ok) & (smin > smax * 1e-15) & jnp.all(jnp.isfinite(s))
     return jnp.where(good, smax / jnp.where(good, smin, 1.0), jnp.inf)
 
 
@@ -100,36 +96,9 @@ def jacobi_singular_values(a: Float[Array, "M P"], sweeps: int = JACOBI_SWEEPS) 
     rounding of either; tested in ``tests/test_lm.py``). Non-finite input gives
     non-finite output.
     """
-    return jnp.stack(_singular_values_cols([a[:, i] for i in range(a.shape[1])], sweeps))
-
-
-def householder_r(a: Float[Array, "M P"]) -> Float[Array, "P P"]:
-    """The (P, P) triangular factor ``R`` of ``a = Q R`` (M >= P) by Householder reflections,
-    elementwise (its singular values are ``a``'s; the rows' signs are not normalised)."""
-    return jnp.stack(_householder_cols([a[:, i] for i in range(a.shape[1])]), axis=1)
-
-
-def _householder_cols(cols):
-    """:func:`householder_r` on the columns (each (M,), or (M, ...) with a trailing batch shape)."""
-    m, p = cols[0].shape[0], len(cols)
-    below = (jnp.arange(m) >= jnp.arange(p)[:, None]).reshape((p, m) + (1,) * (cols[0].ndim - 1))
-    cols = list(cols)
-    for k in range(p):
-        x = jnp.where(below[k], cols[k], 0.0)
-        norm = jnp.sqrt(jnp.sum(x * x, axis=0))
-        alpha = jnp.where(x[k] >= 0, -norm, norm)
-        v = x.at[k].add(-alpha)
-        vv = jnp.sum(v * v, axis=0)
-        beta = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
-        for j in range(k, p):
-            cols[j] = cols[j] - v * (beta * jnp.sum(v * cols[j], axis=0))
-    return [c[:p] for c in cols]
-
-
-def _singular_values_cols(cols, sweeps: int):
-    """:func:`jacobi_singular_values` on the columns (each (M,), or (M, ...) with a trailing batch shape)."""
-    p = len(cols)
-    if cols[0].shape[0] > p:
+    p = a.shape[1]
+    cols = [a[:, i] for i in range(p)]
+    if a.shape[0] > p:
         cols = _householder_cols(cols)
     pairs = [(i, j) for i in range(p) for j in range(i + 1, p)]
 
@@ -137,7 +106,7 @@ def _singular_values_cols(cols, sweeps: int):
         cols = list(cols)
         for i, j in pairs:
             x, y = cols[i], cols[j]
-            al, be, ga = (jnp.sum(u * w, axis=0) for u, w in ((x, x), (y, y), (x, y)))
+            al, be, ga = jnp.sum(x * x), jnp.sum(y * y), jnp.sum(x * y)
             rotate = ga != 0
             zeta = (be - al) / (2.0 * jnp.where(rotate, ga, 1.0))
             # the smaller root of t^2 + 2 zeta t - 1 = 0: the rotation by at most 45 degrees
@@ -149,7 +118,30 @@ def _singular_values_cols(cols, sweeps: int):
         return tuple(cols)
 
     cols = jax.lax.fori_loop(0, sweeps, sweep, tuple(cols))
-    return [jnp.sqrt(jnp.sum(c * c, axis=0)) for c in cols]
+    return jnp.stack([jnp.sqrt(jnp.sum(c * c)) for c in cols])
+
+
+def householder_r(a: Float[Array, "M P"]) -> Float[Array, "P P"]:
+    """The (P, P) triangular factor ``R`` of ``a = Q R`` (M >= P) by Householder reflections,
+    elementwise (its singular values are ``a``'s; the rows' signs are not normalised)."""
+    return jnp.stack(_householder_cols([a[:, i] for i in range(a.shape[1])]), axis=1)
+
+
+def _householder_cols(cols):
+    """:func:`householder_r` on the list of ``a``'s (M,) columns; returns R's (P,) columns."""
+    m, p = cols[0].shape[0], len(cols)
+    rows = jnp.arange(m)
+    cols = list(cols)
+    for k in range(p):
+        x = jnp.where(rows >= k, cols[k], 0.0)
+        norm = jnp.sqrt(jnp.sum(x * x))
+        alpha = jnp.where(x[k] >= 0, -norm, norm)
+        v = x.at[k].add(-alpha)
+        vv = jnp.sum(v * v)
+        beta = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
+        for j in range(k, p):
+            cols[j] = cols[j] - v * (beta * jnp.sum(v * cols[j]))
+    return [c[:p] for c in cols]
 
 
 def solve_small(a: Float[Array, "P P"], b: Float[Array, " P"]) -> Float[Array, " P"]:

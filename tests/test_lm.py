@@ -633,7 +633,7 @@ def test_jacobi_singular_values_vs_lapack_across_conditioning():
         r = np.asarray(householder_r(jnp.asarray(mats[3]))) if m >= p else None
         if r is not None:
             np.testing.assert_allclose(r.T @ r, mats[3].T @ mats[3], rtol=1e-12, atol=1e-12 * np.abs(mats[3]).max() ** 2)
-            assert np.all(np.tril(r, -1) == 0) or np.abs(np.tril(r, -1)).max() < 1e-14
+            assert np.abs(np.tril(r, -1)).max() < 1e-14
     # the sweeps do the work: two leave the columns far from orthogonal
     a = rng.standard_normal((21, 5))
     a /= np.linalg.norm(a, axis=0)
