@@ -144,6 +144,37 @@ def _householder_cols(cols):
     return [c[:p] for c in cols]
 
 
+#: rows of a Jacobian up to which :func:`gram` is one matrix product
+GRAM_ROWS = 2048
+
+
+def gram(j: Float[Array, "M P"]) -> Float[Array, "P P"]:
+    """``J^T J``, with the same value whatever the number of CPU threads.
+
+    XLA's CPU backend splits the long contraction of a tall ``J^T J`` (from ~8,000 rows by
+    8 columns, ~100,000 by 1) across its threads, so its last bits depended on how many
+    cores the process had: a trial analysed in a process pinned to one core (``batch
+    --processes 2``) came out differently from the same trial in a process with two
+    (``benchmarks/README.md``, session 22). Up to ``GRAM_ROWS`` rows this is ``j.T @ j``;
+    above, the rows are taken in chunks of ``GRAM_ROWS`` (each chunk's product in one
+    piece), whose products are then added pairwise in a fixed order.
+    """
+    m = j.shape[0]
+    if m <= GRAM_ROWS:
+        return j.T @ j
+    c = m // GRAM_ROWS
+    head = j[: c * GRAM_ROWS].reshape(c, GRAM_ROWS, j.shape[1])
+    parts = jnp.einsum("cmp,cmq->cpq", head, head)
+    if c * GRAM_ROWS < m:
+        tail = j[c * GRAM_ROWS :]
+        parts = jnp.concatenate([parts, (tail.T @ tail)[None]])
+    while parts.shape[0] > 1:  # a fixed tree of elementwise adds
+        h = parts.shape[0] // 2
+        pair = parts[:h] + parts[h : 2 * h]
+        parts = jnp.concatenate([pair, parts[2 * h :]]) if parts.shape[0] % 2 else pair
+    return parts[0]
+
+
 def solve_small(a: Float[Array, "P P"], b: Float[Array, " P"]) -> Float[Array, " P"]:
     """``a^{-1} b`` by Gaussian elimination unrolled over the (static, small) size.
 
@@ -246,7 +277,7 @@ def _lm_parts(fn, args, xtol, ftol, gtol, lambda0, hessian, jac, free):
         return jnp.linalg.norm(x if free is None else jnp.where(free, x, 0.0))
 
     def model_hessian(x, r, j):
-        a = j.T @ j
+        a = gram(j)
         if hessian == "exact":
             a = a + jnp.einsum("m,mpq->pq", r, hess_fn(x, args))
         return a
@@ -267,7 +298,7 @@ def _lm_parts(fn, args, xtol, ftol, gtol, lambda0, hessian, jac, free):
             cost=0.5 * jnp.dot(r0, r0),
             lam=jnp.asarray(lambda0, x0.dtype),
             nu=jnp.asarray(2.0, x0.dtype),
-            scale=jnp.diag(j0.T @ j0),
+            scale=jnp.diag(gram(j0)),
             it=jnp.asarray(0),
             done=jnp.max(jnp.abs(g0)) <= gtol,
             status=jnp.asarray(CONVERGED),
@@ -311,7 +342,7 @@ def _lm_parts(fn, args, xtol, ftol, gtol, lambda0, hessian, jac, free):
             cost=jnp.where(accept, cost_new, cost),
             lam=jnp.where(accept, lam_acc, lam * nu),
             nu=jnp.where(accept, 2.0, nu * 2.0),
-            scale=jnp.where(accept, jnp.maximum(scale, jnp.diag(j_new.T @ j_new)), scale),
+            scale=jnp.where(accept, jnp.maximum(scale, jnp.diag(gram(j_new))), scale),
             it=state["it"] + 1,
             done=converged | stalled,
             status=jnp.where(converged, CONVERGED, jnp.where(stalled, STALLED, MAX_ITERATIONS)),
@@ -354,6 +385,6 @@ def gauss_newton_covariance(
     p = result.x.shape[0]
     dof = jnp.maximum(jnp.asarray(n_active) - p, 1)
     s2 = 2.0 * result.cost / dof
-    jtj = result.jac.T @ result.jac
+    jtj = gram(result.jac)
     cov = s2 * jnp.linalg.pinv(jtj)
     return cov, jnp.sqrt(s2)

@@ -25,6 +25,10 @@ fewer rows than columns, and a converged fit reported STALLED.
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -1048,3 +1052,58 @@ def test_fit_face_windows_scipy_cannot_improve(face_batch_varpro):
         c0 = 0.5 * np.sum(res_fn(x) ** 2)
         ref = least_squares(res_fn, x, jac=jac_fn, **SCIPY_TOL)
         assert ref.cost >= c0 * (1 - 1e-9), (w, c0, ref.cost)
+
+
+# --------------------------------------------------------------------------- gram
+
+
+@pytest.mark.parametrize("m,p", [(7, 3), (2048, 8), (2049, 8), (9001, 5), (3 * 2048, 1), (40_000, 8)])
+def test_gram_is_jtj(m, p):
+    """gram(J) is J^T J: one product (bit for bit) up to GRAM_ROWS rows, chunks above
+    (including a ragged last chunk), within rounding of numpy's product."""
+    from contactjax.lm import GRAM_ROWS, gram
+
+    j = np.random.default_rng(m + p).normal(size=(m, p)) * np.linspace(1e-3, 10.0, p)
+    got = np.asarray(jax.jit(gram)(jnp.asarray(j)))
+    ref = j.T @ j
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+    if m <= GRAM_ROWS:
+        np.testing.assert_array_equal(got, np.asarray(jax.jit(lambda a: a.T @ a)(jnp.asarray(j))))
+
+
+_THREADS_CHILD = r"""
+import hashlib, os, sys
+import numpy as np
+if sys.argv[1] == "one":
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})  # before JAX starts its threads
+import jax, jax.numpy as jnp
+jax.config.update("jax_enable_x64", True)
+from contactjax.lm import gram, levenberg_marquardt
+rng = np.random.default_rng(0)
+out = []
+for m, p in [(8192, 8), (16384, 5), (100_000, 1)]:
+    out.append(np.asarray(jax.jit(gram)(jnp.asarray(rng.normal(size=(m, p))))))
+# a pooled fit's LM: a cubic surface (8 coefficients) through 20,000 noisy points
+x, y = rng.uniform(-1, 1, size=(2, 20_000))
+basis = jnp.asarray(np.stack([np.ones_like(x), x, y, x * x, x * y, y * y, x ** 3, y ** 3], axis=1))
+z = jnp.asarray(basis @ np.linspace(-0.4, 0.4, 8) + 1e-3 * rng.normal(size=x.size))
+res = jax.jit(lambda t: levenberg_marquardt(lambda t, a: a[0] @ t - a[1], t, (basis, z), max_iter=20))(jnp.zeros(8))
+out.append(np.asarray(res.x))
+print(hashlib.sha1(b"".join(np.ascontiguousarray(o).tobytes() for o in out)).hexdigest())
+"""
+
+
+@pytest.mark.skipif(
+    not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs and affinity"
+)
+def test_gram_and_a_pooled_lm_do_not_depend_on_the_thread_count():
+    """A process on one core and one on several give gram (and an LM over 20,000 residuals)
+    bit for bit: with ``j.T @ j`` these Jacobians' products differ in the last bits, which made
+    ``batch --processes 2`` (a core each) differ from one process on long trials."""
+    digests = []
+    for mode in ("one", "all"):
+        proc = subprocess.run([sys.executable, "-c", _THREADS_CHILD, mode], capture_output=True, text=True,
+                              timeout=600)  # a hang guard
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        digests.append(proc.stdout.strip())
+    assert digests[0] == digests[1]
