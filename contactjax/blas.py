@@ -15,21 +15,38 @@ before jaxlib's library is loaded and starts its pool (:func:`contactjax.cli.mai
 from __future__ import annotations
 
 import functools
+import sys
+import threading
 from contextlib import contextmanager
-from typing import Callable, Iterator, TypeVar
+from typing import Any, Callable, Iterator, TypeVar
 
 F = TypeVar("F", bound=Callable)
+
+_lock = threading.Lock()
+_controller: dict[str, Any] = {"modules": -1, "ctl": None}
+
+
+def _blas_controller():
+    """A :class:`threadpoolctl.ThreadpoolController` of the loaded libraries, made again
+    only when modules were imported since (a BLAS library comes with an import: numpy,
+    scipy, jaxlib's LAPACK through scipy). Finding the libraries reads the process's
+    memory map: ~1.7 ms, once per trial before this cache."""
+    from threadpoolctl import ThreadpoolController
+
+    with _lock:
+        n = len(sys.modules)
+        if _controller["modules"] != n:
+            _controller["ctl"], _controller["modules"] = ThreadpoolController(), n
+        return _controller["ctl"]
 
 
 @contextmanager
 def single_threaded_blas() -> Iterator[None]:
     """Within the block, every BLAS library loaded so far runs on one thread
-    (:func:`threadpoolctl.threadpool_limits`, ~0.6 ms to find them); the previous thread
-    counts are restored on exit. A library first loaded inside the block (jaxlib's LAPACK,
-    at a process's first analysis) is limited from the next block on."""
-    from threadpoolctl import threadpool_limits
-
-    with threadpool_limits(limits=1, user_api="blas"):
+    (:meth:`threadpoolctl.ThreadpoolController.limit`); the previous thread counts are
+    restored on exit. A library first loaded inside the block (jaxlib's LAPACK, at a
+    process's first analysis) is limited from the next block on."""
+    with _blas_controller().limit(limits=1, user_api="blas"):
         yield
 
 

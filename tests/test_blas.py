@@ -53,3 +53,26 @@ def test_analyze_runs_with_one_blas_thread(two_blas_threads, monkeypatch):
         segment.analyze(tr)
     assert seen and set(seen[0]) == {1}
     assert set(_blas_threads()) == {2}  # restored, also when the analysis raised
+
+
+def test_the_library_scan_is_cached_and_restores_the_current_setting(monkeypatch):
+    """The controller (a scan of the process's libraries) is made once, again only after an
+    import, and restores the thread counts in force when a block starts, not those of when
+    it was made."""
+    import sys
+    import types
+
+    from contactjax.blas import _blas_controller
+
+    ctl = ThreadpoolController()
+    if not ctl.select(user_api="blas").lib_controllers:
+        pytest.skip("numpy has no BLAS that threadpoolctl controls")
+    first = _blas_controller()
+    assert _blas_controller() is first
+    monkeypatch.setitem(sys.modules, "_contactjax_test_new_module", types.ModuleType("x"))
+    second = _blas_controller()
+    assert second is not first and _blas_controller() is second
+    with ctl.limit(limits=3, user_api="blas"):
+        with single_threaded_blas():
+            assert set(_blas_threads()) == {1}
+        assert set(_blas_threads()) == {3}
