@@ -309,3 +309,34 @@ def np_face_model(Q, p, rot):
         return J
 
     return res, jac
+
+
+def _needs_two_cpus():
+    import os
+
+    import pytest
+
+    return pytest.mark.skipif(
+        not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+        reason="needs 2 CPUs and sched_setaffinity",
+    )
+
+
+#: skip marker for tests that compare a process pinned to one core with one on several
+needs_two_cpus = _needs_two_cpus()
+
+
+def digests_on_one_and_on_all_cores(child: str) -> list[str]:
+    """Run the Python source ``child`` twice, with ``sys.argv[1]`` "one" (it pins itself to
+    one core before JAX starts) and "all"; each prints a digest of its results on stdout.
+    **Returns:** the two digests."""
+    import subprocess
+    import sys
+
+    digests = []
+    for mode in ("one", "all"):
+        proc = subprocess.run([sys.executable, "-c", child, mode], capture_output=True, text=True,
+                              timeout=600)  # a hang guard
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        digests.append(proc.stdout.strip())
+    return digests

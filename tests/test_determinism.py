@@ -3,9 +3,6 @@ on several (``batch --processes 2`` pins each process to one core)."""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -13,6 +10,8 @@ import numpy as np
 import pytest
 
 from contactjax import determinism
+
+import helpers as H
 
 
 def _sum_sq(x):
@@ -63,17 +62,10 @@ print(hashlib.sha1(b"".join(np.ascontiguousarray(np.asarray(o)).tobytes() for o 
 """
 
 
-@pytest.mark.skipif(
-    not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs and affinity"
-)
+@H.needs_two_cpus
 def test_kernels_do_not_depend_on_the_thread_count():
     """Sums over a (21, 1536) array (the window fits' shape) and a 30,208-row Jacobian's
     condition number (a long trial's joint fit): bit for bit the same in a process on one core
     as in one on several. Under plain ``jax.jit`` (YNNPACK fusions) these differed."""
-    digests = []
-    for mode in ("one", "all"):
-        proc = subprocess.run([sys.executable, "-c", _CHILD, mode], capture_output=True, text=True,
-                              timeout=600)  # a hang guard
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        digests.append(proc.stdout.strip())
-    assert digests[0] == digests[1]
+    one, all_cores = H.digests_on_one_and_on_all_cores(_CHILD)
+    assert one == all_cores

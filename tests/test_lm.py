@@ -25,9 +25,6 @@ fewer rows than columns, and a converged fit reported STALLED.
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -1093,17 +1090,10 @@ print(hashlib.sha1(b"".join(np.ascontiguousarray(o).tobytes() for o in out)).hex
 """
 
 
-@pytest.mark.skipif(
-    not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs and affinity"
-)
+@H.needs_two_cpus
 def test_gram_and_a_pooled_lm_do_not_depend_on_the_thread_count():
     """A process on one core and one on several give gram (and an LM over 20,000 residuals)
     bit for bit: with ``j.T @ j`` these Jacobians' products differ in the last bits, which made
     ``batch --processes 2`` (a core each) differ from one process on long trials."""
-    digests = []
-    for mode in ("one", "all"):
-        proc = subprocess.run([sys.executable, "-c", _THREADS_CHILD, mode], capture_output=True, text=True,
-                              timeout=600)  # a hang guard
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        digests.append(proc.stdout.strip())
-    assert digests[0] == digests[1]
+    one, all_cores = H.digests_on_one_and_on_all_cores(_THREADS_CHILD)
+    assert one == all_cores
