@@ -1,7 +1,8 @@
 """Shared NumPy builders for the contact and LM tests.
 
 Everything here is plain NumPy and independent of ``contactjax`` (no closed
-forms from the library are used to build references or synthetic data).
+forms from the library are used to build references or synthetic data); the last
+helpers run child processes on one core and on all cores.
 Conventions match the library: ``rot`` is tool->world, the peg axis is
 ``a = rot[:, 2]``, the bottom-face centre is ``b = p + L a``; the face plane has
 outward unit normal ``n`` and offset ``d = n . c``.
@@ -9,7 +10,12 @@ outward unit normal ``n`` and offset ``d = n . c``.
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import numpy as np
+import pytest
 
 N_RIM = 3600
 
@@ -311,28 +317,17 @@ def np_face_model(Q, p, rot):
     return res, jac
 
 
-def _needs_two_cpus():
-    import os
-
-    import pytest
-
-    return pytest.mark.skipif(
-        not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
-        reason="needs 2 CPUs and sched_setaffinity",
-    )
-
-
 #: skip marker for tests that compare a process pinned to one core with one on several
-needs_two_cpus = _needs_two_cpus()
+needs_two_cpus = pytest.mark.skipif(
+    not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+    reason="needs 2 CPUs and sched_setaffinity",
+)
 
 
 def digests_on_one_and_on_all_cores(child: str) -> list[str]:
     """Run the Python source ``child`` twice, with ``sys.argv[1]`` "one" (it pins itself to
     one core before JAX starts) and "all"; each prints a digest of its results on stdout.
     **Returns:** the two digests."""
-    import subprocess
-    import sys
-
     digests = []
     for mode in ("one", "all"):
         proc = subprocess.run([sys.executable, "-c", child, mode], capture_output=True, text=True,
