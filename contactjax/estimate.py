@@ -28,6 +28,7 @@ from .lm import (
     LMResult,
     condition_number,
     levenberg_marquardt,
+    solve_small,
 )
 
 
@@ -278,8 +279,16 @@ def _cone_normals(n0: Float[Array, "3"], angles_deg=(0.0, 10.0, 20.0), n_az: int
     return jnp.stack(out)
 
 
+#: the face start's normal equations count as singular when an elimination pivot is at most
+#: this many units of rounding (of its diagonal entry): LAPACK's LU came out non-finite on
+#: pivots up to ~1 unit, and between 1 and 8 its answer is noise as large as itself
+START_RANK_ULPS = 8.0
+
+
 def face_linear_init(n, p, rot, mask):
     """For a fixed normal the face gap is linear in (L, R, d): solve it exactly.
+
+    NaN when the normal equations are singular to rounding (:data:`START_RANK_ULPS`).
 
     Returns ``(theta0 = [0, 0, d, R, L], sum of squared residuals)``.
     """
@@ -294,7 +303,10 @@ def _face_linear_init_soa(n, P, A, mask):
     w = mask.astype(X.dtype)
     A = (X * w[:, None]).T @ X + 1e-18 * jnp.eye(3)
     rhs = (X * w[:, None]).T @ y
-    sol = jnp.linalg.solve(A, rhs)
+    # unrolled elimination, not a LAPACK call per candidate; a pivot within a few roundings
+    # of zero (the tool axis barely turns in the window) gives NaN, so the window has no
+    # start, whichever way the rounding of A fell
+    sol = solve_small(A, rhs, rank_rtol=START_RANK_ULPS * jnp.finfo(A.dtype).eps)
     res = (X @ sol - y) * w
     L, R, d = sol
     return jnp.stack([0.0, 0.0, d, R, L]), jnp.sum(res * res)
@@ -407,18 +419,30 @@ def fit_face_window_lm5(p, rot, mask, max_iter: int = 30):
     From the best of a small cone of normals with (d, R, L) solved linearly. Fast
     but, in the flat (R, L) valley of a window with little tilt variation, it
     stops well short of the minimum within ``max_iter`` (see
-    ``benchmarks/bench_estimator.py``).
+    ``benchmarks/bench_estimator.py``). A window in which the tool axis does not turn
+    (every candidate's linear solve singular to rounding, :data:`START_RANK_ULPS`) does
+    not determine R and L: its fit is finite but reported with ``rms`` and ``cond`` inf and
+    status ``NONFINITE``, so pass 1 does not grow a plane from it.
     """
     a_mean = jnp.sum(rot[:, :, 2] * mask[:, None], axis=0)
     n_c = -a_mean / jnp.linalg.norm(a_mean)
     cands = _cone_normals(n_c)
     P, A = face_soa(p, rot)  # the values of face_residuals / face_jacobian, fetched faster
     thetas, sse = jax.vmap(lambda n: _face_linear_init_soa(n, P, A, mask))(cands)
-    k = jnp.argmin(jnp.where(jnp.isfinite(sse), sse, jnp.inf))
-    n0, theta0 = cands[k], thetas[k]
-    res = levenberg_marquardt(face_residuals_soa, theta0, (n0, P, A, mask), max_iter=max_iter, jac=face_jacobian_soa)
+    finite = jnp.isfinite(sse)
+    k = jnp.argmin(jnp.where(finite, sse, jnp.inf))
+    n0 = cands[k]
+    # no candidate has a start (the tool axis does not turn in the window, so R and L are
+    # not determined): fit from the plane through the tool points (R = L = 0) and report
+    # the window as no face fit (rms and cond inf, status NONFINITE), finite throughout
+    undetermined = ~jnp.any(finite)
     m = jnp.sum(mask)
-    return res, n0, _rms(res.cost, m, 5)
+    d0 = jnp.sum((P[0] * n0[0] + P[1] * n0[1] + P[2] * n0[2]) * mask) / jnp.maximum(m, 1)
+    theta0 = jnp.where(undetermined, jnp.stack([0.0, 0.0, d0, 0.0, 0.0]), thetas[k])
+    res = levenberg_marquardt(face_residuals_soa, theta0, (n0, P, A, mask), max_iter=max_iter, jac=face_jacobian_soa)
+    res = eqx.tree_at(lambda r: (r.cond, r.status), res, (
+        jnp.where(undetermined, jnp.inf, res.cond), jnp.where(undetermined, NONFINITE, res.status)))
+    return res, n0, jnp.where(undetermined, jnp.inf, _rms(res.cost, m, 5))
 
 
 #: ``method`` of :func:`fit_face_windows`: "varpro" (converged, batched closed-form Newton,

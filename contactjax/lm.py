@@ -175,7 +175,7 @@ def gram(j: Float[Array, "M P"]) -> Float[Array, "P P"]:
     return parts[0]
 
 
-def solve_small(a: Float[Array, "P P"], b: Float[Array, " P"]) -> Float[Array, " P"]:
+def solve_small(a: Float[Array, "P P"], b: Float[Array, " P"], rank_rtol: float | None = None) -> Float[Array, " P"]:
     """``a^{-1} b`` by Gaussian elimination unrolled over the (static, small) size.
 
     For the damped normal equations of LM (symmetric, positive definite for
@@ -183,12 +183,24 @@ def solve_small(a: Float[Array, "P P"], b: Float[Array, " P"]) -> Float[Array, "
     under ``vmap`` on CPU is a loop of tiny calls. A zero pivot gives non-finite
     output, which LM treats as a rejected step. Sizes above 8 use
     ``jnp.linalg.solve``.
+
+    ``rank_rtol``: for a symmetric positive semi-definite ``a`` (normal equations), treat it
+    as singular when a pivot is at most ``rank_rtol`` times its diagonal entry before the
+    elimination (what is left of that column once the earlier ones are projected out is
+    then rounding noise): every entry of the answer is NaN. Without it (``None``) only an
+    exact zero pivot gives non-finite output, and a pivot at rounding level gives finite
+    noise, whichever way the rounding of ``a`` fell.
     """
     p = a.shape[0]
     if p > 8:
+        if rank_rtol is not None:
+            raise ValueError("solve_small: rank_rtol needs at most 8 unknowns")
         return jnp.linalg.solve(a, b)
     m = [[a[i, k] for k in range(p)] + [b[i]] for i in range(p)]
+    singular = False
     for k in range(p):
+        if rank_rtol is not None:
+            singular = singular | ~(m[k][k] > rank_rtol * a[k, k])
         inv = 1.0 / m[k][k]
         for i in range(k + 1, p):
             f = m[i][k] * inv
@@ -199,7 +211,8 @@ def solve_small(a: Float[Array, "P P"], b: Float[Array, " P"]) -> Float[Array, "
         for c in range(i + 1, p):
             acc = acc - m[i][c] * x[c]
         x[i] = acc / m[i][i]
-    return jnp.stack(x)
+    out = jnp.stack(x)
+    return out if rank_rtol is None else jnp.where(singular, jnp.nan, out)
 
 
 def levenberg_marquardt(

@@ -924,15 +924,19 @@ def test_fit_face_windows_matches_scipy(face_batch):
         assert np.rad2deg(np.arccos(np.clip(n_ref @ nl, -1, 1))) < 1e-3
 
 
-def test_fit_face_windows_constant_tilt_is_ill_conditioned(face_batch):
+def test_fit_face_windows_fixed_orientation_has_no_fit(face_batch):
+    """The window whose tool orientation never changes (constant tilt, azimuth and spin) does
+    not determine R and L: every start is singular, so the window is reported as no face fit
+    (rms and cond inf, status NONFINITE: pass 1 grows no plane from it), with finite
+    parameters, whichever way the rounding of its normal equations fell; the well-posed
+    windows are finite, well conditioned and fitted."""
     truths, data, fit, normals = face_batch
-    conds = np.asarray(fit.cond)
-    assert conds[N_WIN] > 1e3
-    # the well-posed windows are much better conditioned than that
-    assert np.all(np.asarray(conds[:N_WIN]) < 1e4)
-    # no NaN, whatever the conditioning
-    assert np.all(np.isfinite(np.asarray(fit.theta)))
-    assert int(fit.status[N_WIN]) != NONFINITE
+    theta, conds = np.asarray(fit.theta), np.asarray(fit.cond)
+    assert np.all(np.isfinite(theta)) and np.all(np.isfinite(normals))
+    assert float(fit.rms[N_WIN]) == np.inf and conds[N_WIN] == np.inf
+    assert int(fit.status[N_WIN]) == NONFINITE
+    assert np.all(np.isfinite(np.asarray(fit.rms[:N_WIN]))) and np.all(conds[:N_WIN] < 1e4)
+    assert np.all(np.asarray(fit.status[:N_WIN]) != NONFINITE)
 
 
 def test_fit_face_windows_cond_is_numpys_at_the_solution(face_batch):
@@ -940,15 +944,12 @@ def test_fit_face_windows_cond_is_numpys_at_the_solution(face_batch):
     numpy's of each window's own column-normalised Jacobian at its solution, padding included."""
     win = _FACE_WIN["win"]
     fit = face_batch[2]
-    for w in range(N_WIN + 1):
+    for w in range(N_WIN):  # (window N_WIN, the fixed orientation, has no fit: cond inf)
         _, n0, _ = E.fit_face_window(win.p[w], win.rot[w], win.mask[w])  # the window's chart
         J = np.asarray(E.face_jacobian(fit.theta[w], (n0, win.p[w], win.rot[w], win.mask[w])))
         assert np.all(J[M_WIN:] == 0)
         ref = np.linalg.cond(J / np.linalg.norm(J, axis=0))
-        if ref > 1e15:  # rank deficient to rounding (the constant-tilt window): inf
-            assert float(fit.cond[w]) == np.inf, w
-        else:
-            assert float(fit.cond[w]) == pytest.approx(ref, rel=1e-8), w
+        assert float(fit.cond[w]) == pytest.approx(ref, rel=1e-8), w
 
 
 def test_fit_hole_windows_cond_is_numpys_at_the_solution():
@@ -976,6 +977,61 @@ def test_solve_small_vs_numpy(p):
     b = rng.normal(size=p)
     x = np.asarray(jax.jit(solve_small)(jnp.asarray(a), jnp.asarray(b)))
     np.testing.assert_allclose(x, np.linalg.solve(a, b), rtol=1e-9, atol=1e-12)
+
+
+def test_solve_small_rank_rtol():
+    """With ``rank_rtol`` a pivot at rounding level gives NaN everywhere; a merely
+    ill-conditioned system (smallest eigenvalue 1e-10 of the largest) is still solved."""
+    eps = np.finfo(np.float64).eps
+    solve = jax.jit(solve_small, static_argnames="rank_rtol")
+    rng = np.random.default_rng(3)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    b = rng.normal(size=3)
+    for ev, singular in (([2.0, 1.0, 0.5], False), ([10.0, 1.0, 1e-9], False), ([10.0, 1.0, 0.0], True),
+                         ([3.0, 0.0, 0.0], True)):
+        a = (q * ev) @ q.T
+        x = np.asarray(solve(jnp.asarray(a), jnp.asarray(b), rank_rtol=8 * eps))
+        if singular:
+            assert np.all(np.isnan(x)), (ev, x)
+        else:
+            ref = np.linalg.solve(a, b)
+            tol = 1e3 * eps * np.linalg.cond(a) * np.abs(ref).max()
+            np.testing.assert_allclose(x, ref, rtol=0, atol=tol)
+    # a semi-definite Gram of collinear columns, as the face start's with a fixed tool axis
+    c = rng.normal(size=(21, 1)) @ np.array([[0.9, -0.4, -1.0]])
+    x = np.asarray(solve(jnp.asarray(c.T @ c), jnp.asarray(c.T @ rng.normal(size=21)), rank_rtol=8 * eps))
+    assert np.all(np.isnan(x))
+    with pytest.raises(ValueError, match="rank_rtol"):
+        solve_small(jnp.eye(9), jnp.ones(9), rank_rtol=1e-15)
+
+
+@pytest.mark.parametrize("turn", ["fixed", "1e-9 rad", "5-20 deg"])
+def test_face_start_is_nan_when_the_axis_does_not_turn(turn):
+    """The face start (d, R, L for a fixed normal) is numpy's least squares of the linear
+    face gap when the tool axis turns in the window, and NaN when it turns by nothing or
+    by rounding-level angles (R and L are not determined then)."""
+    rng = np.random.default_rng(8)
+    if turn == "5-20 deg":
+        p, rot, n0 = _face_args(4)
+    else:
+        p, rot, n0 = _face_args(4, tilt=(10.0, 10.0))
+        base = H.tilted_rotation(N_FACE, np.deg2rad(10.0), 0.3)
+        jitter = 0.0 if turn == "fixed" else 1e-9
+        rot = np.stack([H.tilted_rotation(N_FACE, np.deg2rad(10.0) + jitter * rng.standard_normal(), 0.3)
+                        for _ in range(p.shape[0])]) if jitter else np.repeat(base[None], p.shape[0], 0)
+    mask = np.ones(p.shape[0], bool)
+    mask[-3:] = False
+    theta, sse = jax.jit(E.face_linear_init)(jnp.asarray(n0), jnp.asarray(p), jnp.asarray(rot), jnp.asarray(mask))
+    theta, sse = np.asarray(theta), float(sse)
+    if turn != "5-20 deg":
+        assert np.all(np.isnan(theta[2:])) and np.isnan(sse)
+        return
+    na = rot[mask, :, 2] @ n0
+    X = np.stack([na, -np.sqrt(1 - na * na), -np.ones_like(na)], axis=1)
+    y = -(p[mask] @ n0)
+    (L, R, d), res, *_ = np.linalg.lstsq(X, y, rcond=None)
+    np.testing.assert_allclose(theta, [0.0, 0.0, d, R, L], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(sse, res[0], rtol=1e-6)
 
 
 @pytest.mark.parametrize("case", ["exp", "circle", "rosenbrock"])
