@@ -28,13 +28,12 @@ from __future__ import annotations
 
 import os
 import time
-from functools import partial
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import hmm, task
+from . import determinism, hmm, task
 from .blas import with_single_threaded_blas
 from .estimate import Poses, bucket_size, hold_nearest, make_windows, pad_poses, prepare_poses, window_step
 from .io import Trial
@@ -149,7 +148,7 @@ def _window_fitter(models, max_iter):
 
         return jax.vmap(fit)(p, rot, mask)
 
-    @jax.jit
+    @determinism.jit
     def run(x0s, fms, p, rot, mask):
         return [one_model(m, x0, fm, p, rot, mask) for m, x0, fm in zip(models, x0s, fms)]
 
@@ -177,7 +176,7 @@ def _probe_fitter(models):
 
         return jax.vmap(cond)(p, rot, mask)
 
-    @jax.jit
+    @determinism.jit
     def run(x0s, fms, p, rot, mask):
         return [one_model(m, x0, fm, p, rot, mask) for m, x0, fm in zip(models, x0s, fms)]
 
@@ -185,7 +184,7 @@ def _probe_fitter(models):
     return run
 
 
-@partial(jax.jit, static_argnums=(0,))
+@determinism.jit(static_argnums=(0,))
 def _sample_gaps(model, params, p, rot):
     return _model_gaps(model, params, p, rot)
 
@@ -230,7 +229,7 @@ def _pool_fitter(models, names, per_seg, n_segs, max_iter=60):
             out.append((jnp.where(masks[k][:, None], g, 0.0) / scales[k]).reshape(-1))
         return jnp.concatenate(out)
 
-    @jax.jit
+    @determinism.jit
     def run(x0, fm, seg_ids, masks, scales, p, rot):
         args = (fm, seg_ids, masks, scales, p, rot)
         res = levenberg_marquardt(residuals, x0, args, max_iter=max_iter)
@@ -421,7 +420,7 @@ def _decode(obs, obs_mask, means, sds, log_init, log_trans, m_dur, length):
     return np.asarray(path)
 
 
-_viterbi_md = jax.jit(hmm.viterbi_min_duration, static_argnames=("min_duration", "substates"))
+_viterbi_md = determinism.jit(hmm.viterbi_min_duration, static_argnames=("min_duration", "substates"))
 
 
 def _sub_hmm(A, pi, active, use_other, dt, mean_duration):

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from . import hmm, task
+from . import determinism, hmm, task
 from .io import read_json, write_json_atomic
 
 __all__ = [
@@ -269,7 +269,7 @@ def default_hmm(
 
 # --------------------------------------------------------------------------- decoding
 
-_viterbi_md = jax.jit(hmm.viterbi_min_duration, static_argnames=("min_duration", "substates"))
+_viterbi_md = determinism.jit(hmm.viterbi_min_duration, static_argnames=("min_duration", "substates"))
 
 
 @eqx.filter_jit

@@ -39,18 +39,21 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from . import determinism
+
 _local = threading.local()
 
 
 def batchable(fn: Callable | None = None, *, static_argnames: Sequence[str] = ()):
-    """Decorator: ``jax.jit(fn)`` that joins the current :class:`Lockstep` batch, if any.
+    """Decorator: ``jax.jit(fn)`` (:func:`contactjax.determinism.jit`: the same values on any
+    number of CPU threads) that joins the current :class:`Lockstep` batch, if any.
 
     Dynamic arguments must be positional; keyword arguments are static (they take part
     in grouping and are passed to ``fn`` unchanged).
     """
     if fn is None:
         return lambda f: batchable(f, static_argnames=static_argnames)
-    jitted = jax.jit(fn, static_argnames=tuple(static_argnames))
+    jitted = determinism.jit(fn, static_argnames=tuple(static_argnames))
 
     @wraps(fn)
     def wrapper(*args, **kwargs):
@@ -191,7 +194,7 @@ class Lockstep:
                 # all-reduce per iteration, which deadlocked on 2 CPU host devices
                 spec = PartitionSpec("trials")
                 body = jax.shard_map(body, mesh=self.mesh, in_specs=spec, out_specs=spec, check_vma=False)
-            prog = jax.jit(body)
+            prog = determinism.jit(body)
             self._compiled[key] = prog
         return prog
 

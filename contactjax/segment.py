@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import contacts, hmm, task
+from . import contacts, determinism, hmm, task
 from .blas import with_single_threaded_blas
 from .estimate import (
     PegPlane,
@@ -1057,8 +1057,8 @@ def _rank_planes(p, a, valid, thg, g, normals, sigma0, keep):
 
 #: compiled forms of two small functions that analyze calls on the host: run op by op,
 #: each of their dozen operations is dispatched on its own (~1 ms a call, against 20 us)
-_tangent_basis = jax.jit(tangent_basis)
-_hole_centre = jax.jit(hole_centre)
+_tangent_basis = determinism.jit(tangent_basis)
+_hole_centre = determinism.jit(hole_centre)
 
 
 def _initial_hole(poses, geom, inhole, cfg):
