@@ -927,9 +927,11 @@ RANKED_PLANES = 6
 
 
 @batchable
-def _window_dR(n, L, p, rot, mask):
+def _window_dR(n, L, wi, p, rot, mask):
     """Exact (d, R) of the face gap for fixed normals ``n`` (H, 3) and lengths ``L`` (H,)
-    on windows (H, M, ...). **Returns:** theta (H, 5) = [0, 0, d, R, L]."""
+    on the windows ``wi`` (H,) of all windows ``p`` (W, M, 3), ``rot``, ``mask`` (gathered
+    here, not op by op on the host). **Returns:** theta (H, 5) = [0, 0, d, R, L]."""
+    p, rot, mask = p[wi], rot[wi], mask[wi]
 
     def one(n, L, p, rot, mask):
         a = rot[:, :, 2]
@@ -979,7 +981,7 @@ def _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, n_hyp=24, gr
     idx = np.repeat(idx_w, len(HYP_LENGTHS))
     Ls = np.tile(np.asarray(HYP_LENGTHS), len(idx_w))
     wi = nearest_window(poses.p.shape[0], step, win.p.shape[0])[idx]  # where each chosen fit came from
-    hyp = np.asarray(_window_dR(n0, Ls, win.p[wi], win.rot[wi], win.mask[wi]))
+    hyp = np.asarray(_window_dR(n0, Ls, wi, win.p, win.rot, win.mask))
     valid = poses.valid if poses.valid is not None else np.ones(poses.p.shape[0], bool)
     thg, g = grow_face_hypotheses(
         hyp, n0, poses.p, poses.rot, valid, sigma0, method=grow_method
