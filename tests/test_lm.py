@@ -1014,11 +1014,10 @@ def test_face_start_is_nan_when_the_axis_does_not_turn(turn):
     if turn == "5-20 deg":
         p, rot, n0 = _face_args(4)
     else:
-        p, rot, n0 = _face_args(4, tilt=(10.0, 10.0))
-        base = H.tilted_rotation(N_FACE, np.deg2rad(10.0), 0.3)
-        jitter = 0.0 if turn == "fixed" else 1e-9
+        p, _, n0 = _face_args(4, tilt=(10.0, 10.0))
+        jitter = 0.0 if turn == "fixed" else 1e-9  # rad of tilt; 0: every rotation the same
         rot = np.stack([H.tilted_rotation(N_FACE, np.deg2rad(10.0) + jitter * rng.standard_normal(), 0.3)
-                        for _ in range(p.shape[0])]) if jitter else np.repeat(base[None], p.shape[0], 0)
+                        for _ in range(p.shape[0])])
     mask = np.ones(p.shape[0], bool)
     mask[-3:] = False
     theta, sse = jax.jit(E.face_linear_init)(jnp.asarray(n0), jnp.asarray(p), jnp.asarray(rot), jnp.asarray(mask))
