@@ -272,7 +272,7 @@ def _lm_parts(fn, args, xtol, ftol, gtol, lambda0, hessian, jac, free):
     """``(init(x0) -> state, body(state) -> state, finish(state) -> LMResult)`` of one problem.
 
     `levenberg_marquardt` is ``finish(while_loop(it < max_iter and not done, body,
-    init(x0)))``; `lm_lanes_resumable` runs the same loop in two parts.
+    init(x0)))``.
     """
     if hessian not in ("gauss-newton", "exact"):
         raise ValueError(f"hessian must be 'gauss-newton' or 'exact', got {hessian!r}")
@@ -362,29 +362,29 @@ def _lm_parts(fn, args, xtol, ftol, gtol, lambda0, hessian, jac, free):
         )
 
     def finish(out):
-        finite = jnp.isfinite(out["cost"]) & jnp.all(jnp.isfinite(out["x"]))
-        # a stall with a tiny gradient is a converged solution, not a failure
-        status = jnp.where(
-            ~finite,
-            NONFINITE,
-            jnp.where(
-                (out["status"] == STALLED)
-                & (jnp.max(jnp.abs(out["j"].T @ out["r"])) <= 1e-8 * (1.0 + out["cost"])),
-                CONVERGED,
-                out["status"],
-            ),
-        )
-        return LMResult(
-            x=out["x"],
-            cost=out["cost"],
-            residuals=out["r"],
-            jac=out["j"],
-            iterations=out["it"],
-            status=status,
-            cond=condition_number(out["j"]),
-        )
+        return lm_result(out["x"], out["cost"], out["r"], out["j"], out["it"], out["status"])
 
     return init, body, finish
+
+
+def lm_result(x, cost, residuals, jac, iterations, status) -> LMResult:
+    """The :class:`LMResult` of an LM run that stopped at ``x`` (P,) with ``cost``, ``residuals``
+    (M,) and ``jac`` (M, P) there, after ``iterations`` with the loop's ``status``: non-finite
+    values give ``NONFINITE``, and a stall with a tiny gradient counts as converged."""
+    finite = jnp.isfinite(cost) & jnp.all(jnp.isfinite(x))
+    status = jnp.where(
+        ~finite,
+        NONFINITE,
+        jnp.where(
+            (status == STALLED) & (jnp.max(jnp.abs(jac.T @ residuals)) <= 1e-8 * (1.0 + cost)),
+            CONVERGED,
+            status,
+        ),
+    )
+    return LMResult(
+        x=x, cost=cost, residuals=residuals, jac=jac, iterations=iterations, status=status,
+        cond=condition_number(jac),
+    )
 
 
 def gauss_newton_covariance(
