@@ -16,8 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from . import contacts, facefit
-from .chunking import map_rows
+from . import contacts, facefit, facelm
+from .chunking import map_blocks, map_rows
 from .lockstep import batchable
 from .geometry import dot3, normal_from_angles, safe_sqrt, tangent_basis
 from .io import Trial
@@ -28,6 +28,7 @@ from .lm import (
     LMResult,
     condition_number,
     levenberg_marquardt,
+    lm_result,
     solve_small,
 )
 
@@ -413,17 +414,10 @@ _FACE_LAMBDA0 = 0.1
 _FACE_HESSIAN = "exact"
 
 
-def fit_face_window_lm5(p, rot, mask, max_iter: int = 30):
-    """Fit model 2 to one window by LM on all five parameters (the original path).
-
-    From the best of a small cone of normals with (d, R, L) solved linearly. Fast
-    but, in the flat (R, L) valley of a window with little tilt variation, it
-    stops well short of the minimum within ``max_iter`` (see
-    ``benchmarks/bench_estimator.py``). A window in which the tool axis does not turn
-    (every candidate's linear solve singular to rounding, :data:`START_RANK_ULPS`) does
-    not determine R and L: its fit is finite but reported with ``rms`` and ``cond`` inf and
-    status ``NONFINITE``, so pass 1 does not grow a plane from it.
-    """
+def _face_lm5_start(p, rot, mask):
+    """The start of :func:`fit_face_window_lm5` on one window: the best of a cone of normals
+    with (d, R, L) solved linearly. **Returns:** ``(theta0 (5,), n0 (3,), P, A (3, M),
+    undetermined)``; ``undetermined`` when no candidate has a start (then R = L = 0)."""
     a_mean = jnp.sum(rot[:, :, 2] * mask[:, None], axis=0)
     n_c = -a_mean / jnp.linalg.norm(a_mean)
     cands = _cone_normals(n_c)
@@ -439,10 +433,67 @@ def fit_face_window_lm5(p, rot, mask, max_iter: int = 30):
     m = jnp.sum(mask)
     d0 = jnp.sum((P[0] * n0[0] + P[1] * n0[1] + P[2] * n0[2]) * mask) / jnp.maximum(m, 1)
     theta0 = jnp.where(undetermined, jnp.stack([0.0, 0.0, d0, 0.0, 0.0]), thetas[k])
-    res = levenberg_marquardt(face_residuals_soa, theta0, (n0, P, A, mask), max_iter=max_iter, jac=face_jacobian_soa)
+    return theta0, n0, P, A, undetermined
+
+
+def _face_lm5_mark(res, n0, undetermined, mask):
+    """:func:`fit_face_window_lm5`'s output from its LM result: an undetermined window as no fit."""
     res = eqx.tree_at(lambda r: (r.cond, r.status), res, (
         jnp.where(undetermined, jnp.inf, res.cond), jnp.where(undetermined, NONFINITE, res.status)))
-    return res, n0, jnp.where(undetermined, jnp.inf, _rms(res.cost, m, 5))
+    return res, n0, jnp.where(undetermined, jnp.inf, _rms(res.cost, jnp.sum(mask), 5))
+
+
+def fit_face_window_lm5(p, rot, mask, max_iter: int = 30):
+    """Fit model 2 to one window by LM on all five parameters (the original path).
+
+    From the best of a small cone of normals with (d, R, L) solved linearly. Fast
+    but, in the flat (R, L) valley of a window with little tilt variation, it
+    stops well short of the minimum within ``max_iter`` (see
+    ``benchmarks/bench_estimator.py``). A window in which the tool axis does not turn
+    (every candidate's linear solve singular to rounding, :data:`START_RANK_ULPS`) does
+    not determine R and L: its fit is finite but reported with ``rms`` and ``cond`` inf and
+    status ``NONFINITE``, so pass 1 does not grow a plane from it.
+    :func:`fit_face_windows_lm5` runs the same fit on many windows at once.
+    """
+    theta0, n0, P, A, undetermined = _face_lm5_start(p, rot, mask)
+    res = levenberg_marquardt(face_residuals_soa, theta0, (n0, P, A, mask), max_iter=max_iter, jac=face_jacobian_soa)
+    return _face_lm5_mark(res, n0, undetermined, mask)
+
+
+#: windows per block of :func:`fit_face_windows_lm5` in :func:`fit_face_windows`: a block's
+#: per-sample columns (21 samples x 6 x 128 windows, 130 kB) stay in the core's cache, where
+#: all of a trial's 1,536 windows at once (1.5 MB) ran 1.3-2x slower, most with the other
+#: core busy (``benchmarks/README.md``, session 24)
+FACE_LANES = 128
+
+
+def fit_face_windows_lm5(
+    p: Float[Array, "B M 3"], rot: Float[Array, "B M 3 3"], mask: Bool[Array, "B M"], max_iter: int = 30
+):
+    """:func:`fit_face_window_lm5` on every window of a block, the LM with the windows in SIMD
+    lanes (:func:`contactjax.facelm.face_lm_lanes`): the same starts, iteration and stopping
+    tests, the iterates equal to rounding (its sums are taken in another order).
+    **Returns:** ``(LMResult, n0 (B, 3), rms (B,) m)`` with a leading window axis, as
+    ``vmap(fit_face_window_lm5)``; residuals, Jacobian and cost are evaluated at the solution.
+    """
+    theta0, n0, P, A, undetermined = jax.vmap(_face_lm5_start)(p, rot, mask)
+    B = p.shape[0]
+    pad = -B % facelm.LANE_MULTIPLE  # whole SIMD vectors: a window's fit is then that of any block
+
+    def lanes(x):  # (B, ...) -> (..., B + pad), the last window repeated
+        x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
+        return jnp.moveaxis(x, 0, -1)
+
+    x, it, status = facelm.face_lm_lanes(lanes(theta0), lanes(n0), lanes(P), lanes(A), lanes(mask), max_iter)
+    x, it, status = x[:, :B], it[:B], status[:B]
+
+    def result(x, it, status, n0, P, A, mask):
+        args = (n0, P, A, mask)
+        r, j = face_residuals_soa(x, args), face_jacobian_soa(x, args)
+        return lm_result(x, 0.5 * jnp.dot(r, r), r, j, it, status)
+
+    res = jax.vmap(result)(x.T, it, status, n0, P, A, mask)
+    return jax.vmap(_face_lm5_mark)(res, n0, undetermined, mask)
 
 
 #: ``method`` of :func:`fit_face_windows`: "varpro" (converged, batched closed-form Newton,
@@ -548,9 +599,14 @@ def fit_face_windows(win: Windows, max_iter: int = 30, method: str = "lm5"):
         return fit, normals
     # chunks of ROW_CHUNK windows: a long trial's fits would hold every lane's LM
     # intermediates at once (~25 kB a window: 1.3 GB for 50,000)
-    res, n0, rms = map_rows(
-        lambda p, r, m: fit_face_window(p, r, m, max_iter, method), (win.p, win.rot, win.mask)
-    )
+    if method == "lm5":  # the windows in SIMD lanes, FACE_LANES at a time
+        res, n0, rms = map_blocks(
+            lambda p, r, m: fit_face_windows_lm5(p, r, m, max_iter), (win.p, win.rot, win.mask), FACE_LANES
+        )
+    else:
+        res, n0, rms = map_rows(
+            lambda p, r, m: fit_face_window(p, r, m, max_iter, method), (win.p, win.rot, win.mask)
+        )
     normals = jax.vmap(normal_from_angles)(res.x[:, :2], n0)
     fit = WindowFit(theta=res.x, rms=rms, cond=res.cond, status=res.status, iterations=res.iterations)
     return fit, normals

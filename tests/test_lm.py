@@ -297,8 +297,11 @@ def test_face_jacobian_vs_central_differences():
 def test_face_soa_forms_equal_bit_for_bit():
     """face_residuals_soa / face_jacobian_soa (samples component-major, what the window fits and
     the growth run) give exactly face_residuals' / face_jacobian's values, under jit(vmap) over
-    windows as the pipeline runs them, with masked rows; and the window fit from them is the LM
-    of face_residuals with face_jacobian from the same start."""
+    windows as the pipeline runs them, with masked rows; and the window fit (its LM with the
+    windows in SIMD lanes, facelm) reaches the minimum of the per-window LM of face_residuals with
+    face_jacobian from the same start: the same cost to rounding, the same status. (Its sums are
+    taken in another order, so in the flat (R, L) valley the iterates, and where the LM stops, may
+    differ at the ~1e-7 level; never by more than 1e-5 relative here.)"""
     rng = np.random.default_rng(12)
     ps, rots = [], []
     for _ in range(16):
@@ -332,8 +335,11 @@ def test_face_soa_forms_equal_bit_for_bit():
 
     th0, nref = jax.jit(jax.vmap(start))(p, rot, mask)
     res = ref(th0, nref, p, rot, mask)
-    assert np.array_equal(np.asarray(fit.theta), np.asarray(res.x))
-    assert np.array_equal(np.asarray(fit.iterations), np.asarray(res.iterations))
+    rms_ref = np.sqrt(2 * np.asarray(res.cost) / (np.sum(np.asarray(mask), axis=1) - 5))
+    np.testing.assert_allclose(np.asarray(fit.rms), rms_ref, rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(fit.theta), np.asarray(res.x), rtol=1e-5, atol=0)
+    assert np.array_equal(np.asarray(fit.status), np.asarray(res.status))
+    assert np.all(np.asarray(fit.iterations) <= 30) and np.all(np.asarray(fit.iterations) >= 5)
 
 
 def test_face_jacobian_peg_along_the_normal():
