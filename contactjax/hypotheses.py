@@ -21,10 +21,10 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from . import facefit
-from .estimate import face_jacobian, face_jacobian_soa, face_residuals, face_residuals_soa
+from . import facefit, facelm
+from .estimate import face_jacobian, face_residuals, face_residuals_soa
 from .geometry import angles_from_normal, dot3, normal_from_angles, safe_sqrt
-from .lm import FTOL, GTOL, LAMBDA0, XTOL, _lm_parts, levenberg_marquardt
+from .lm import levenberg_marquardt
 from .lockstep import batchable
 
 #: most inliers a growth round refits to (``None``: all of them)
@@ -81,54 +81,50 @@ def _grow_one(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, k_in:
     return theta, g
 
 
-def _lm_lanes(x0, lane_args, shared, max_iter: int, first: int, group: int, active=None):
-    """The face-model LM of every lane (``x0`` (H, 5)), as ``vmap(levenberg_marquardt)``.
+def _lm_lanes(x0, n0, P, A, mask, max_iter: int, first: int, group: int, active=None):
+    """The face-model LM of every lane (hypothesis) from ``x0`` (H, 5) about ``n0`` (H, 3) on
+    its samples ``P``, ``A`` (3, k, H) and ``mask`` (k, H) (lanes last: SIMD lanes of
+    :mod:`contactjax.facelm`), as ``vmap(levenberg_marquardt)`` would fit each.
 
-    A batched ``while_loop`` runs at its slowest lane's pace, and in a growth round a
-    few hypotheses (free motion that happens to lie near a plane) run the whole
-    budget where most converge in 10-20 iterations. So all lanes run ``first``
-    iterations together; the unfinished ones are then gathered ``group`` at a time
-    and run to ``max_iter``. Each lane applies the same LM iterations as alone, so
-    the solutions are those of one loop over all lanes.
-    ``lane_args`` holds each lane's (H, ...) arrays ``(n0, P, A, mask)``, or ``(n0,
-    mask)`` with ``shared = (P, A)`` when every lane fits the same samples: positions and axes
-    component-major (3, M), as :func:`contactjax.estimate.face_residuals_soa` takes them.
+    A batched loop runs at its slowest lane's pace, and in a growth round a few hypotheses
+    (free motion that happens to lie near a plane) run the whole budget where most converge
+    in 10-20 iterations. So all lanes run ``first`` iterations together; the unfinished ones
+    are then gathered ``group`` at a time and run to ``max_iter``. Each lane runs the same
+    LM iterations as alone. The lanes are padded to whole SIMD vectors
+    (:data:`contactjax.facelm.LANE_MULTIPLE`, as ``group`` should be one), so a lane's
+    solution does not depend on the others.
     ``active`` (H,) bool, default all: only these lanes are finished in groups; the
     others stop after the first ``first`` iterations (``first = 0``: they keep ``x0``).
     **Returns:** (H, 5) solutions.
     """
-
-    def parts(la, sh):
-        args = la[:1] + sh + la[1:] if sh else la
-        return _lm_parts(face_residuals_soa, args, XTOL, FTOL, GTOL, LAMBDA0, "gauss-newton", face_jacobian_soa, None)
-
-    def run(state, la, sh, until):
-        body = parts(la, sh)[1]
-        return jax.lax.while_loop(lambda st: (st["it"] < until) & (~st["done"]), body, state)
-
-    state = jax.vmap(lambda x, la: parts(la, shared)[0](x))(x0, lane_args)
-    if min(first, max_iter) > 0:
-        state = jax.vmap(lambda st, la: run(st, la, shared, min(first, max_iter)))(state, lane_args)
     H = x0.shape[0]
-    pending = (~state["done"]) & (state["it"] < max_iter)
-    if active is not None:
-        pending = pending & active
+    pad = -H % facelm.LANE_MULTIPLE
+    if active is None:
+        active = jnp.ones(H, bool)
+    if pad:  # copies of the last lane, never finished in groups
+        last = lambda v, axis: jnp.concatenate([v, jnp.repeat(jax.lax.slice_in_dim(v, -1, None, axis=axis), pad, axis)], axis)  # noqa: E731
+        x0, n0, active = last(x0, 0), last(n0, 0), jnp.concatenate([active, jnp.zeros(pad, bool)])
+        P, A, mask = last(P, -1), last(A, -1), last(mask, -1)
+    data = facelm.face_lm_prepare(n0.T, P, A, mask)
+    state = facelm.face_lm_init(x0.T, data)
+    if min(first, max_iter) > 0:
+        state = facelm.face_lm_run(state, data, min(first, max_iter))
+    Hp = H + pad
+    pending = (~state["done"]) & (state["it"] < max_iter) & active
     n_pending = jnp.sum(pending)
-    n_groups = -(-H // group)
+    n_groups = -(-Hp // group)
     order = jnp.argsort(~pending, stable=True)  # the unfinished lanes first
-    order = jnp.concatenate([order, jnp.full(n_groups * group - H, order[-1])])
+    order = jnp.concatenate([order, jnp.full(n_groups * group - Hp, order[-1])])
 
     def one_group(c):
         gi, state = c
         lanes = jax.lax.dynamic_slice_in_dim(order, gi * group, group)
-        take = lambda v: v[lanes]  # noqa: E731
-        sub = jax.vmap(lambda st, la: run(st, la, shared, max_iter))(
-            jax.tree_util.tree_map(take, state), jax.tree_util.tree_map(take, lane_args)
-        )
-        return gi + 1, jax.tree_util.tree_map(lambda v, w: v.at[lanes].set(w), state, sub)
+        take = lambda v: v[..., lanes]  # noqa: E731
+        sub = facelm.face_lm_run(jax.tree_util.tree_map(take, state), jax.tree_util.tree_map(take, data), max_iter)
+        return gi + 1, jax.tree_util.tree_map(lambda v, w: v.at[..., lanes].set(w), state, sub)
 
     _, state = jax.lax.while_loop(lambda c: c[0] * group < n_pending, one_group, (0, state))
-    return state["x"]
+    return state["x"][:, :H].T
 
 
 def _grow_lm_lanes(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, k_in: float, n_fit: int,
@@ -138,14 +134,16 @@ def _grow_lm_lanes(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, 
     group = LM_GROUP if group is None else group
     ones = jnp.ones(p.shape[0], bool)
     a = rot[:, :, 2]
-    # the LM's samples component-major (3, N): the values of face_residuals, loaded faster
+    # the samples component-major (3, N): the values of face_residuals, loaded faster
     pT, aT = p.T, a.T
+    H = theta.shape[0]
 
     def gaps(th, n):  # face_residuals at every sample, from the component-major samples
         return face_residuals_soa(th, (n, pT, aT, ones))
 
-    def soa(idx):  # (H, k) sample indices -> P, A (H, 3, k)
-        return jnp.moveaxis(pT[:, idx], 0, 1), jnp.moveaxis(aT[:, idx], 0, 1)
+    def lanes(idx, used):  # (H, k) sample indices -> P, A (3, k, H), mask (k, H): lanes last, split in blocks
+        ix, m = facelm.split_samples(idx.T), facelm.split_samples(used.T)
+        return pT[:, ix], aT[:, ix], m
 
     def body(_, th):
         g = jax.vmap(gaps)(th, n0)  # (H, N)
@@ -153,20 +151,20 @@ def _grow_lm_lanes(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, 
         into = -jax.vmap(lambda m: aT[0] * m[0] + aT[1] * m[1] + aT[2] * m[2])(n) > 0.5  # dot3(a, m)
         inl = (jnp.abs(g) < k_in * sigma) & valid[None, :] & into
         if n_fit >= p.shape[0]:
-            x = _lm_lanes(th, (n0, inl), (pT, aT), max_iter, first, group)
+            every = (jnp.broadcast_to(pT[:, :, None], pT.shape + (H,)), jnp.broadcast_to(aT[:, :, None], aT.shape + (H,)))
+            x = _lm_lanes(th, n0, *every, inl.T, max_iter, first, group)
         else:
             idx, used = jax.vmap(lambda m: spread_subset(m, n_fit))(inl)
             k = n_fit // 2
             if k < SPLIT_MIN:
-                x = _lm_lanes(th, (n0, *soa(idx), used), (), max_iter, first, group)
+                x = _lm_lanes(th, n0, *lanes(idx, used), max_iter, first, group)
             else:
                 # most hypotheses have at most k inliers, and for them the first k slots of
                 # the subset are the whole of it (spread_subset takes every inlier in order):
                 # they run on k slots; the few with more run on all n_fit, in groups
                 big = jnp.sum(inl, axis=1) > k
-                x = _lm_lanes(th, (n0, *soa(idx[:, :k]), used[:, :k]), (), max_iter, first,
-                              group, active=~big)
-                x_big = _lm_lanes(th, (n0, *soa(idx), used), (), max_iter, 0, group, active=big)
+                x = _lm_lanes(th, n0, *lanes(idx[:, :k], used[:, :k]), max_iter, first, group, active=~big)
+                x_big = _lm_lanes(th, n0, *lanes(idx, used), max_iter, 0, group, active=big)
                 x = jnp.where(big[:, None], x_big, x)
         return jnp.where(jnp.all(jnp.isfinite(x), axis=1, keepdims=True), x, th)
 

@@ -188,11 +188,16 @@ def _lm_problems(face_trial, H=37, seed=0):
     return jnp.asarray(x0), lane_args, ref
 
 
-@pytest.mark.parametrize("first,group", [(15, 16), (6, 5), (0, 37), (30, 16), (15, 64)])
+@pytest.mark.parametrize("first,group", [(15, 16), (6, 5), (0, 37), (30, 16), (15, 64), (6, 8)])
 def test_lm_lanes_equal_one_loop_over_all_lanes(face_trial, first, group):
     """All lanes for `first` iterations, then the unfinished ones `group` at a time: every
-    lane's solution is the one `vmap(levenberg_marquardt)` gives it (groups that do not
-    divide the lanes, a first phase of none or all of the budget)."""
+    lane's solution is the one a single loop over all lanes (facelm.face_lm_lanes) gives it,
+    bit for bit with groups of whole SIMD vectors (multiples of facelm.LANE_MULTIPLE), to
+    rounding with others (groups that do not divide the lanes, a first phase of none or all of
+    the budget); and the minimum of `vmap(levenberg_marquardt)`, whose sums are taken in another
+    order: the same cost to 1e-9 on the lanes it converges, the same parameters to ~1e-6 in the
+    flat (R, L) valley."""
+    from contactjax import facelm
     from contactjax.hypotheses import _lm_lanes
 
     x0, lane_args, ref = _lm_problems(face_trial)
@@ -200,16 +205,36 @@ def test_lm_lanes_equal_one_loop_over_all_lanes(face_trial, first, group):
     # the problems are mixed: lanes that stop early, lanes that need the second phase,
     # lanes that use the whole budget
     assert np.sum(it <= 15) >= 10 and np.sum(it > 15) >= 10 and np.any(it == 30)
-    # _lm_lanes takes the samples component-major (estimate.face_residuals_soa): the same values
+    # _lm_lanes takes the samples component-major with the lanes last (3, k, H)
     n0s, p, rot, used = lane_args
-    soa = (n0s, jnp.swapaxes(p, 1, 2), jnp.swapaxes(rot[:, :, :, 2], 1, 2), used)
-    x = jax.jit(lambda x0, la: _lm_lanes(x0, la, (), 30, first, group))(x0, soa)
-    np.testing.assert_allclose(np.asarray(x), np.asarray(ref.x), rtol=1e-12, atol=1e-15)
+    P, A = jnp.moveaxis(p, 0, -1).swapaxes(0, 1), jnp.moveaxis(rot[:, :, :, 2], 0, -1).swapaxes(0, 1)
+    x = np.asarray(jax.jit(lambda x0, n0s, P, A, m: _lm_lanes(x0, n0s, P, A, m, 30, first, group))(x0, n0s, P, A, used.T))
+    H = x0.shape[0]
+    pad = -H % facelm.LANE_MULTIPLE
+    padded = lambda v: jnp.concatenate([v, jnp.repeat(v[..., -1:], pad, axis=-1)], axis=-1)  # noqa: E731
+    one = jax.jit(lambda *a: facelm.face_lm_lanes(*a, max_iter=30))(
+        padded(x0.T), padded(n0s.T), padded(P), padded(A), padded(used.T))
+    x_one = np.asarray(one[0]).T[:H]
+    if group % facelm.LANE_MULTIPLE == 0:
+        assert np.array_equal(x, x_one)
+    else:
+        np.testing.assert_allclose(x, x_one, rtol=1e-9, atol=1e-12)
+
+    def cost(th, h):
+        r = estimate.face_residuals(jnp.asarray(th), (n0s[h], p[h], rot[h], used[h]))
+        return 0.5 * float(jnp.sum(r * r))
+
+    conv = np.flatnonzero((np.asarray(ref.status) == 0) & (it < 30))
+    assert conv.size >= 20
+    for h in conv:
+        assert cost(x[h], h) == pytest.approx(cost(ref.x[h], h), rel=1e-9), h
+    np.testing.assert_allclose(x[conv], np.asarray(ref.x)[conv], rtol=1e-5, atol=1e-8)
 
 
 def test_grow_lanes_equal_per_hypothesis_growth(face_trial):
     """The 'lm' growth (every hypothesis in lanes, `_lm_lanes` refits) against the
-    per-hypothesis `_grow_one` under vmap, for a subset refit and an all-sample one."""
+    per-hypothesis `_grow_one` under vmap, for a subset refit and an all-sample one (groups of
+    8, so the second phase runs)."""
     from contactjax.hypotheses import _grow_lm_lanes, _grow_one
 
     tr, poses = face_trial
@@ -226,15 +251,14 @@ def test_grow_lanes_equal_per_hypothesis_growth(face_trial):
         out = jax.jit(lambda t, n, k=n_fit: _grow_lm_lanes(t, n, p, rot, valid, 5e-5, 3, 30, 3.0, k, 8, 8))(theta, n0)
         if n_fit == 64:
             # both tiers of the subset refit: hypotheses with at most 32 inliers refit on 32
-            # slots (the same samples in the same order; sums of other lengths round
-            # differently, and LM's unconverged lanes carry that on), the others on 64
+            # slots (the same samples in the same order), the others on 64
             inl = np.sum((np.abs(np.asarray(ref[1])) < 3 * 5e-5) & np.asarray(valid), axis=1)
             assert np.sum(inl <= 32) >= 3 and np.sum(inl > 32) >= 3
-            np.testing.assert_allclose(np.asarray(out[0]), np.asarray(ref[0]), rtol=1e-8, atol=1e-11)
-            np.testing.assert_allclose(np.asarray(out[1]), np.asarray(ref[1]), rtol=0, atol=1e-10)
-        else:
-            np.testing.assert_allclose(np.asarray(out[0]), np.asarray(ref[0]), rtol=1e-10, atol=1e-13)
-            np.testing.assert_allclose(np.asarray(out[1]), np.asarray(ref[1]), rtol=0, atol=1e-12)
+        # the lanes' LM (facelm) takes its sums in another order than levenberg_marquardt's
+        # matrix products, and the unconverged lanes of the flat (R, L) valley carry that on:
+        # measured up to 1e-6 relative in theta and 2e-7 m in the gaps (the noise is 5e-5 m)
+        np.testing.assert_allclose(np.asarray(out[0]), np.asarray(ref[0]), rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(out[1]), np.asarray(ref[1]), rtol=0, atol=2e-6)
 
 
 def test_grow_method_errors():
@@ -327,7 +351,19 @@ def test_grow_subset_tiers_equal_one_subset_refit(face_trial):
         assert np.sum((counts >= lo) & (counts <= hi)) >= 2, (lo, hi, counts)
     ref = jax.jit(jax.vmap(lambda t, n: _grow_one(t, n, p, rot, valid, sigma, 3, 30, 3.0, n_fit)))(theta, n0)
     out = jax.jit(lambda t, n: _grow_lm_lanes(t, n, p, rot, valid, sigma, 3, 30, 3.0, n_fit))(theta, n0)
-    # the same samples in the same order; sums of other lengths round differently, and an
-    # unconverged LM carries that on (rad and m: 1e-9 is far below the noise's effect)
-    np.testing.assert_allclose(np.asarray(out[0]), np.asarray(ref[0]), rtol=1e-8, atol=1e-9)
-    np.testing.assert_allclose(np.asarray(out[1]), np.asarray(ref[1]), rtol=0, atol=1e-9)
+    # the same samples in the same order; the lanes' sums (facelm) are taken in another order
+    # than levenberg_marquardt's, and an unconverged LM carries that on. The discrete outcome,
+    # every hypothesis' inliers, is the same; the parameters agree to 1e-7 (rad, m: far below
+    # the noise's effect, 5e-5 m) where the peg is plausible (L < 0.3 m); a lane that wandered
+    # off along the valley where d and L trade off (here L ~ 0.67 m) has the same cost to 1e-4
+    th_o, th_r, g_o, g_r = (np.asarray(v) for v in (out[0], ref[0], out[1], ref[1]))
+    inl_o, inl_r = np.abs(g_o) < 3 * sigma, np.abs(g_r) < 3 * sigma
+    assert np.array_equal(inl_o, inl_r)
+    plausible = (th_r[:, 4] < 0.3) & (th_r[:, 4] > 0)
+    assert plausible.sum() >= H - 3
+    np.testing.assert_allclose(th_o[plausible], th_r[plausible], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(g_o[plausible], g_r[plausible], rtol=0, atol=2e-6)
+    v = np.asarray(valid)
+    for h in np.flatnonzero(~plausible):
+        use = inl_r[h] & v
+        assert np.sum(g_o[h, use] ** 2) == pytest.approx(np.sum(g_r[h, use] ** 2), rel=1e-4), h
