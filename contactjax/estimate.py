@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from . import contacts, facefit, facelm
+from . import contacts, facefit, facelm, lmlanes
 from .chunking import map_blocks, map_rows
 from .lockstep import batchable
 from .geometry import dot3, normal_from_angles, safe_sqrt, tangent_basis
@@ -478,7 +478,7 @@ def fit_face_windows_lm5(
     """
     theta0, n0, P, A, undetermined = jax.vmap(_face_lm5_start)(p, rot, mask)
     B = p.shape[0]
-    pad = -B % facelm.LANE_MULTIPLE  # whole SIMD vectors: a window's fit is then that of any block
+    pad = -B % lmlanes.LANE_MULTIPLE  # whole SIMD vectors: a window's fit is then that of any block
 
     def lanes(x):  # (B, ...) -> (..., B + pad), the last window repeated
         x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from . import facefit, facelm
+from . import facefit, facelm, lmlanes
 from .estimate import face_jacobian, face_residuals, face_residuals_soa
 from .geometry import angles_from_normal, dot3, normal_from_angles, safe_sqrt
 from .lm import levenberg_marquardt
@@ -91,14 +91,14 @@ def _lm_lanes(x0, n0, P, A, mask, max_iter: int, first: int, group: int, active=
     in 10-20 iterations. So all lanes run ``first`` iterations together; the unfinished ones
     are then gathered ``group`` at a time and run to ``max_iter``. Each lane runs the same
     LM iterations as alone. The lanes are padded to whole SIMD vectors
-    (:data:`contactjax.facelm.LANE_MULTIPLE`, as ``group`` should be one), so a lane's
+    (:data:`contactjax.lmlanes.LANE_MULTIPLE`, as ``group`` should be one), so a lane's
     solution does not depend on the others.
     ``active`` (H,) bool, default all: only these lanes are finished in groups; the
     others stop after the first ``first`` iterations (``first = 0``: they keep ``x0``).
     **Returns:** (H, 5) solutions.
     """
     H = x0.shape[0]
-    pad = -H % facelm.LANE_MULTIPLE
+    pad = -H % lmlanes.LANE_MULTIPLE
     if active is None:
         active = jnp.ones(H, bool)
     if pad:  # copies of the last lane, never finished in groups
@@ -142,7 +142,7 @@ def _grow_lm_lanes(theta, n0, p, rot, valid, sigma, rounds: int, max_iter: int, 
         return face_residuals_soa(th, (n, pT, aT, ones))
 
     def lanes(idx, used):  # (H, k) sample indices -> P, A (3, k, H), mask (k, H): lanes last, split in blocks
-        ix, m = facelm.split_samples(idx.T), facelm.split_samples(used.T)
+        ix, m = lmlanes.split_samples(idx.T), lmlanes.split_samples(used.T)
         return pT[:, ix], aT[:, ix], m
 
     def body(_, th):

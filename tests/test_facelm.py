@@ -14,7 +14,7 @@ from scipy.optimize import least_squares
 
 import contactjax  # noqa: F401  (float64)
 from contactjax import estimate as E
-from contactjax import facelm
+from contactjax import facelm, lmlanes
 from contactjax.geometry import normal_from_angles, tangent_basis
 from contactjax.lm import CONVERGED, MAX_ITERATIONS
 
@@ -105,7 +105,7 @@ def test_a_lane_does_not_depend_on_the_others():
     bit, in a block of 8 with other windows, of 16 and of 24 (the windows in another order):
     lanes never mix, so a window's fit does not depend on its block."""
     p, rot, mask, n0, th0, _ = _windows(9, n_lanes=24)
-    assert facelm.LANE_MULTIPLE == 8
+    assert lmlanes.LANE_MULTIPLE == 8
     x24, it24, st24 = _run(th0, n0, p, rot, mask)
     for sel in (list(range(8)), list(range(16, 24))[::-1] + list(range(8)), [5, 17, 2, 9, 23, 0, 11, 14]):
         x, it, st = _run(th0[sel], n0[sel], p[sel], rot[sel], mask[sel])

@@ -192,12 +192,12 @@ def _lm_problems(face_trial, H=37, seed=0):
 def test_lm_lanes_equal_one_loop_over_all_lanes(face_trial, first, group):
     """All lanes for `first` iterations, then the unfinished ones `group` at a time: every
     lane's solution is the one a single loop over all lanes (facelm.face_lm_lanes) gives it,
-    bit for bit with groups of whole SIMD vectors (multiples of facelm.LANE_MULTIPLE), to
+    bit for bit with groups of whole SIMD vectors (multiples of lmlanes.LANE_MULTIPLE), to
     rounding with others (groups that do not divide the lanes, a first phase of none or all of
     the budget); and the minimum of `vmap(levenberg_marquardt)`, whose sums are taken in another
     order: the same cost to 1e-9 on the lanes it converges, the same parameters to ~1e-6 in the
     flat (R, L) valley."""
-    from contactjax import facelm
+    from contactjax import facelm, lmlanes
     from contactjax.hypotheses import _lm_lanes
 
     x0, lane_args, ref = _lm_problems(face_trial)
@@ -210,12 +210,12 @@ def test_lm_lanes_equal_one_loop_over_all_lanes(face_trial, first, group):
     P, A = jnp.moveaxis(p, 0, -1).swapaxes(0, 1), jnp.moveaxis(rot[:, :, :, 2], 0, -1).swapaxes(0, 1)
     x = np.asarray(jax.jit(lambda x0, n0s, P, A, m: _lm_lanes(x0, n0s, P, A, m, 30, first, group))(x0, n0s, P, A, used.T))
     H = x0.shape[0]
-    pad = -H % facelm.LANE_MULTIPLE
+    pad = -H % lmlanes.LANE_MULTIPLE
     padded = lambda v: jnp.concatenate([v, jnp.repeat(v[..., -1:], pad, axis=-1)], axis=-1)  # noqa: E731
     one = jax.jit(lambda *a: facelm.face_lm_lanes(*a, max_iter=30))(
         padded(x0.T), padded(n0s.T), padded(P), padded(A), padded(used.T))
     x_one = np.asarray(one[0]).T[:H]
-    if group % facelm.LANE_MULTIPLE == 0:
+    if group % lmlanes.LANE_MULTIPLE == 0:
         assert np.array_equal(x, x_one)
     else:
         np.testing.assert_allclose(x, x_one, rtol=1e-9, atol=1e-12)
