@@ -460,11 +460,12 @@ def fit_face_window_lm5(p, rot, mask, max_iter: int = 30):
     return _face_lm5_mark(res, n0, undetermined, mask)
 
 
-#: windows per block of :func:`fit_face_windows_lm5` in :func:`fit_face_windows`: a block's
-#: per-sample columns (21 samples x 6 x 128 windows, 130 kB) stay in the core's cache, where
+#: windows per block of the window fits on lanes (:func:`fit_face_windows_lm5` in
+#: :func:`fit_face_windows`, :func:`fit_hole_windows`): a block's per-sample columns
+#: (21 samples x 6 x 128 windows, 130 kB for the face) stay in the core's cache, where
 #: all of a trial's 1,536 windows at once (1.5 MB) ran 1.3-2x slower, most with the other
 #: core busy (``benchmarks/README.md``, session 24)
-FACE_LANES = 128
+WINDOW_LANES = 128
 
 
 def fit_face_windows_lm5(
@@ -478,7 +479,7 @@ def fit_face_windows_lm5(
     """
     theta0, n0, P, A, undetermined = jax.vmap(_face_lm5_start)(p, rot, mask)
     B = p.shape[0]
-    pad = -B % lmlanes.LANE_MULTIPLE  # whole SIMD vectors: a window's fit is then that of any block
+    pad = -B % lmlanes.LANE_MULTIPLE  # whole SIMD vectors (lmlanes.LANE_MULTIPLE)
 
     def lanes(x):  # (B, ...) -> (..., B + pad), the last window repeated
         x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
@@ -599,9 +600,9 @@ def fit_face_windows(win: Windows, max_iter: int = 30, method: str = "lm5"):
         return fit, normals
     # chunks of ROW_CHUNK windows: a long trial's fits would hold every lane's LM
     # intermediates at once (~25 kB a window: 1.3 GB for 50,000)
-    if method == "lm5":  # the windows in SIMD lanes, FACE_LANES at a time
+    if method == "lm5":  # the windows in SIMD lanes, WINDOW_LANES at a time
         res, n0, rms = map_blocks(
-            lambda p, r, m: fit_face_windows_lm5(p, r, m, max_iter), (win.p, win.rot, win.mask), FACE_LANES
+            lambda p, r, m: fit_face_windows_lm5(p, r, m, max_iter), (win.p, win.rot, win.mask), WINDOW_LANES
         )
     else:
         res, n0, rms = map_rows(
@@ -744,27 +745,63 @@ def fit_hole_windows(win: Windows, geom: PegPlane, rh_ratio: float = 0.97, max_i
 
     Each window's rim points and bottom centres are put in the face's plane once
     (:func:`hole_plane_coords`); model 3 is then an LM fit of :func:`wall_circle_residuals`
-    (the values of :func:`wall_residuals`) with its closed-form Jacobian, and model 4's
+    (the values of :func:`wall_residuals`) with its closed-form Jacobian, the windows in SIMD
+    lanes (:mod:`contactjax.lmlanes`, :data:`WINDOW_LANES` at a time), and model 4's
     :func:`inserted_plane_residuals` (those of :func:`inserted_residuals`), linear in the hole
     position, is solved in closed form (:func:`_inserted_fit`; ``iterations`` 0, ``cond`` 1).
 
     **Returns:** ``(wall WindowFit with theta=[cu, cv, Rh], inserted WindowFit with theta=[cu, cv])``.
     """
 
-    def one(p, rot, mask):
+    return map_blocks(lambda p, r, m: _fit_hole_block(p, r, m, geom, rh_ratio, max_iter),
+                      (win.p, win.rot, win.mask), WINDOW_LANES)
+
+
+def wall_circle_normal_equations(theta, data):
+    """Cost, ``J^T J`` and ``J^T r`` of :func:`wall_circle_residuals` at ``theta`` (3, B) for
+    every lane (window) of ``data = (qa (2, M, B), mask (M, B))``, for
+    :mod:`contactjax.lmlanes` (rows as :func:`wall_circle_jacobian`)."""
+    qa, mask = data
+    du, dv = qa[0] - theta[0], qa[1] - theta[1]
+    rho2 = du * du + dv * dv
+    pos = rho2 > 1e-30  # safe_sqrt's threshold
+    rho = jnp.where(pos, jnp.sqrt(jnp.where(pos, rho2, 1.0)), 0.0)
+    inv = jnp.where(pos, 1.0 / jnp.sqrt(jnp.where(pos, rho2, 1.0)), 0.0)
+    cols = jnp.stack([-du * inv, -dv * inv, -jnp.ones_like(du), rho - theta[2]], axis=1)  # (M, 4, B)
+    return lmlanes.normal_equations(cols, mask)
+
+
+def _fit_hole_block(p, rot, mask, geom, rh_ratio, max_iter):
+    """:func:`fit_hole_windows` on a block of windows (B, M, ...), model 3's LM on lanes."""
+
+    def prepare(p, rot, mask):
         cu, cv = _lateral_mean(geom, p, rot, mask)
-        m = jnp.sum(mask)
         # the rim points and bottom centres do not move with the hole parameters: compute
         # them once, not in every LM iteration (and the Jacobians in closed form)
         qa, qb = hole_plane_coords(geom, p, rot)
-        r3 = levenberg_marquardt(
-            wall_circle_residuals, jnp.stack([cu, cv, geom.R / rh_ratio]), (qa, mask), max_iter=max_iter,
-            jac=wall_circle_jacobian,
-        )
-        r4 = _inserted_fit(jnp.stack([cu, cv]), qb, mask)
+        return jnp.stack([cu, cv, geom.R / rh_ratio]), qa, qb
+
+    x0, qa, qb = jax.vmap(prepare)(p, rot, mask)
+    B = p.shape[0]
+    pad = -B % lmlanes.LANE_MULTIPLE  # whole SIMD vectors (lmlanes.LANE_MULTIPLE)
+
+    def lanes(x):  # (B, ...) -> (..., B + pad)
+        return jnp.moveaxis(lmlanes.pad_lanes(x, pad, axis=0), 0, -1)
+
+    data = (jnp.moveaxis(lanes(qa), 1, 0), lanes(mask))  # qa (2, M, B + pad)
+    out = lmlanes.lm_run(lmlanes.lm_init(lanes(x0), data, wall_circle_normal_equations), data, max_iter,
+                         wall_circle_normal_equations)
+    x, it, status = out["x"][:, :B].T, out["it"][:B], out["status"][:B]
+
+    def result(x, it, status, c, qa, qb, mask):
+        args = (qa, mask)
+        r = wall_circle_residuals(x, args)
+        r3 = lm_result(x, 0.5 * jnp.dot(r, r), r, wall_circle_jacobian(x, args), it, status)
+        r4 = _inserted_fit(c, qb, mask)
+        m = jnp.sum(mask)
         return r3, _rms(r3.cost, m, 3), r4, _rms(r4.cost, 2 * m, 2)
 
-    r3, rms3, r4, rms4 = map_rows(one, (win.p, win.rot, win.mask))  # bounded memory, as the face fit
+    r3, rms3, r4, rms4 = jax.vmap(result)(x, it, status, x0[:, :2], qa, qb, mask)
     f3 = WindowFit(theta=r3.x, rms=rms3, cond=r3.cond, status=r3.status, iterations=r3.iterations)
     f4 = WindowFit(theta=r4.x, rms=rms4, cond=r4.cond, status=r4.status, iterations=r4.iterations)
     return f3, f4

@@ -85,8 +85,8 @@ def face_lm_lanes(
     The iteration of :func:`contactjax.lm.levenberg_marquardt` with its default
     tolerances and ``hessian="gauss-newton"``; each lane stops on its own tests, after at
     most ``max_iter`` iterations (the loop runs until the last lane stops). Shapes as
-    :func:`face_normal_equations`. Lanes never mix; with ``B`` a multiple of
-    :data:`contactjax.lmlanes.LANE_MULTIPLE` a lane's result is the same, bit for bit, in any block.
+    :func:`face_normal_equations`. Lanes never mix; pad ``B`` to a multiple of
+    :data:`contactjax.lmlanes.LANE_MULTIPLE` (see there).
     **Returns:** ``(x (5, B), iterations (B,), status (B,))``, status as the LM's before its
     final checks (:func:`contactjax.lm.lm_result` completes it).
     """

@@ -91,8 +91,7 @@ def _lm_lanes(x0, n0, P, A, mask, max_iter: int, first: int, group: int, active=
     in 10-20 iterations. So all lanes run ``first`` iterations together; the unfinished ones
     are then gathered ``group`` at a time and run to ``max_iter``. Each lane runs the same
     LM iterations as alone. The lanes are padded to whole SIMD vectors
-    (:data:`contactjax.lmlanes.LANE_MULTIPLE`, as ``group`` should be one), so a lane's
-    solution does not depend on the others.
+    (:data:`contactjax.lmlanes.LANE_MULTIPLE`, as ``group`` should be one).
     ``active`` (H,) bool, default all: only these lanes are finished in groups; the
     others stop after the first ``first`` iterations (``first = 0``: they keep ``x0``).
     **Returns:** (H, 5) solutions.

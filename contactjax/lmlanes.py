@@ -27,7 +27,9 @@ from .lm import CONVERGED, FTOL, GTOL, LAMBDA0, MAX_ITERATIONS, STALLED, XTOL, s
 
 #: lane counts that are a multiple of this run every lane in whole SIMD vectors; with other
 #: counts the compiled loops' remainder lanes can round differently (~1e-10 relative after an
-#: LM run), so callers pad to a multiple to make a lane's result independent of its block
+#: LM run), so callers pad to a multiple. Lanes never mix, but the compiler may still
+#: vectorise some block sizes otherwise: a lane's result can differ between blocks of
+#: different sizes in its last bits (seen: 1e-18 m on one of seven sizes tried)
 LANE_MULTIPLE = 8
 
 #: most samples a lane's sums take in one reduction: :func:`split_samples` lays longer sample

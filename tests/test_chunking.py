@@ -47,7 +47,7 @@ def test_map_rows_needs_arrays():
 
 
 def _kernel_bytes(fn, W, M=25, **static):
-    """XLA's temp + output bytes of ``fn`` compiled for W windows of M samples (compile only)."""
+    """XLA's ``(temp, output)`` bytes of ``fn`` compiled for W windows of M samples (compile only)."""
     from contactjax import estimate
 
     win = estimate.Windows(
@@ -60,20 +60,21 @@ def _kernel_bytes(fn, W, M=25, **static):
         s = jax.ShapeDtypeStruct((), jnp.float64)
         args = (win, estimate.PegPlane(n=jax.ShapeDtypeStruct((3,), jnp.float64), d=s, R=s, L=s))
     ma = jax.jit(fn, static_argnames=tuple(static)).lower(*args, **static).compile().memory_analysis()
-    return ma.temp_size_in_bytes + ma.output_size_in_bytes
+    return ma.temp_size_in_bytes, ma.output_size_in_bytes
 
 
 @pytest.mark.parametrize("name", ["fit_face_windows", "fit_hole_windows"])
 def test_window_fit_memory_is_bounded_in_the_window_count(name):
-    """Peak working memory of the window fits stays that of ROW_CHUNK windows: 5x the windows
-    (a long trial) may add only the inputs and outputs, not every lane's LM intermediates."""
+    """Peak working memory of the window fits stays that of one block of windows (the lanes'
+    WINDOW_LANES, the per-window fits' ROW_CHUNK): 5x the windows (a long trial) adds only the
+    inputs and outputs, not every lane's LM intermediates."""
     from contactjax import estimate
     from contactjax.chunking import ROW_CHUNK
 
     fn = getattr(estimate, name).raw
-    small = _kernel_bytes(fn, ROW_CHUNK)
-    large = _kernel_bytes(fn, 5 * ROW_CHUNK)
-    assert large < 2.0 * small, (name, small / 2**20, large / 2**20)
+    (t_small, o_small), (t_large, o_large) = _kernel_bytes(fn, ROW_CHUNK), _kernel_bytes(fn, 5 * ROW_CHUNK)
+    assert t_large < 1.25 * t_small + 2**16, (name, t_small / 2**20, t_large / 2**20)
+    assert o_large <= 5 * o_small + 2**10  # the outputs: a fixed size per window
 
 
 @pytest.mark.parametrize("n,block", [(3, 4), (4, 4), (5, 4), (17, 5)])
