@@ -101,9 +101,9 @@ def _lm_lanes(x0, n0, P, A, mask, max_iter: int, first: int, group: int, active=
     if active is None:
         active = jnp.ones(H, bool)
     if pad:  # copies of the last lane, never finished in groups
-        last = lambda v, axis: jnp.concatenate([v, jnp.repeat(jax.lax.slice_in_dim(v, -1, None, axis=axis), pad, axis)], axis)  # noqa: E731
-        x0, n0, active = last(x0, 0), last(n0, 0), jnp.concatenate([active, jnp.zeros(pad, bool)])
-        P, A, mask = last(P, -1), last(A, -1), last(mask, -1)
+        x0, n0 = lmlanes.pad_lanes(x0, pad, 0), lmlanes.pad_lanes(n0, pad, 0)
+        active = jnp.concatenate([active, jnp.zeros(pad, bool)])
+        P, A, mask = (lmlanes.pad_lanes(v, pad) for v in (P, A, mask))
     data = facelm.face_lm_prepare(n0.T, P, A, mask)
     state = facelm.face_lm_init(x0.T, data)
     if min(first, max_iter) > 0:
