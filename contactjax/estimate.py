@@ -482,8 +482,7 @@ def fit_face_windows_lm5(
     pad = -B % lmlanes.LANE_MULTIPLE  # whole SIMD vectors (lmlanes.LANE_MULTIPLE)
 
     def lanes(x):  # (B, ...) -> (..., B + pad), the last window repeated
-        x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
-        return jnp.moveaxis(x, 0, -1)
+        return jnp.moveaxis(lmlanes.pad_lanes(x, pad, axis=0), 0, -1)
 
     x, it, status = facelm.face_lm_lanes(lanes(theta0), lanes(n0), lanes(P), lanes(A), lanes(mask), max_iter)
     x, it, status = x[:, :B], it[:B], status[:B]
@@ -598,8 +597,8 @@ def fit_face_windows(win: Windows, max_iter: int = 30, method: str = "lm5"):
         res, normals, rms = _fit_face_varpro_batch(win.p, win.rot, win.mask)
         fit = WindowFit(theta=res.x, rms=rms, cond=res.cond, status=res.status, iterations=res.iterations)
         return fit, normals
-    # chunks of ROW_CHUNK windows: a long trial's fits would hold every lane's LM
-    # intermediates at once (~25 kB a window: 1.3 GB for 50,000)
+    # in blocks (lm5: WINDOW_LANES windows; the others: ROW_CHUNK): a long trial's fits would
+    # hold every lane's LM intermediates at once (~25 kB a window: 1.3 GB for 50,000)
     if method == "lm5":  # the windows in SIMD lanes, WINDOW_LANES at a time
         res, n0, rms = map_blocks(
             lambda p, r, m: fit_face_windows_lm5(p, r, m, max_iter), (win.p, win.rot, win.mask), WINDOW_LANES
