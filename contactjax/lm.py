@@ -255,8 +255,9 @@ def levenberg_marquardt(
       autodiff's P tangent passes are most of an iteration (the face model:
       :func:`contactjax.estimate.face_jacobian`).
     - `free`: (P,) bool, the parameters to fit (default all); the others stay at ``x0``.
-      Their Jacobian columns are zeroed, so the damped normal equations decouple and
-      their steps are exactly zero, and the relative-step test measures only the free
+      Their rows and columns of ``J^T J`` and ``J^T r`` are zeroed (with the exact Hessian,
+      their Jacobian columns), so the damped normal equations decouple and their steps are
+      exactly zero, and the relative-step test measures only the free
       ones: the iterations of the fit of the free parameters alone, with the mask an
       array rather than a static choice, so one compiled program serves every subset.
       The result's ``jac`` has the zero columns (``cond`` is then ``inf``).
@@ -279,47 +280,52 @@ def _lm_parts(fn, args, xtol, ftol, gtol, lambda0, hessian, jac, free):
     jac_fn = jax.jacfwd(fn) if jac is None else jac
     if free is not None:
         free = jnp.asarray(free, bool)
-        jac_all = jac_fn
-
-        def jac_fn(x, a):
-            return jnp.where(free, jac_all(x, a), 0.0)
-
-    hess_fn = jax.jacfwd(jac_fn)
+    jac_masked = jac_fn if free is None else (lambda x, a: jnp.where(free, jac_fn(x, a), 0.0))
+    hess_fn = jax.jacfwd(jac_masked)
+    # Gauss-Newton with `free`: the iterations use the whole Jacobian and zero the held rows
+    # and columns of J^T J and J^T r (P x P: the same sums, without an M x P masked copy)
+    mask_late = free is not None and hessian == "gauss-newton"
+    jac_iter = jac_fn if mask_late else jac_masked
 
     def xnorm(x):
         return jnp.linalg.norm(x if free is None else jnp.where(free, x, 0.0))
 
-    def model_hessian(x, r, j):
-        a = gram(j)
+    def model(x, r, j):
+        """(model Hessian, gradient, diag(J^T J)) at ``x`` of the free parameters."""
+        jtj = gram(j)
+        a = jtj
         if hessian == "exact":
             a = a + jnp.einsum("m,mpq->pq", r, hess_fn(x, args))
-        return a
+        g = j.T @ r
+        scale = jnp.diag(jtj)
+        if mask_late:
+            a = jnp.where(free[:, None] & free[None, :], a, 0.0)
+            g, scale = jnp.where(free, g, 0.0), jnp.where(free, scale, 0.0)
+        return a, g, scale
 
     def init(x0):
         x0 = jnp.asarray(x0)
         if not jnp.issubdtype(x0.dtype, jnp.floating):
             x0 = x0.astype(float)
         r0 = fn(x0, args)
-        j0 = jac_fn(x0, args)
-        g0 = j0.T @ r0
+        a0, g0, scale0 = model(x0, r0, jac_iter(x0, args))
         return dict(
             x=x0,
             r=r0,
-            j=j0,
-            a=model_hessian(x0, r0, j0),
+            a=a0,
             g=g0,
             cost=0.5 * jnp.dot(r0, r0),
             lam=jnp.asarray(lambda0, x0.dtype),
             nu=jnp.asarray(2.0, x0.dtype),
-            scale=jnp.diag(gram(j0)),
+            scale=scale0,
             it=jnp.asarray(0),
             done=jnp.max(jnp.abs(g0)) <= gtol,
             status=jnp.asarray(CONVERGED),
         )
 
     def body(state):
-        x, r, j, a, g, cost, lam, nu, scale = (
-            state[k] for k in ("x", "r", "j", "a", "g", "cost", "lam", "nu", "scale")
+        x, r, a, g, cost, lam, nu, scale = (
+            state[k] for k in ("x", "r", "a", "g", "cost", "lam", "nu", "scale")
         )
         dscale = jnp.where(scale > 0, scale, 1.0)
         dx = solve_small(a + lam * jnp.diag(dscale), -g)
@@ -332,9 +338,7 @@ def _lm_parts(fn, args, xtol, ftol, gtol, lambda0, hessian, jac, free):
         rho = jnp.where(pred > 0, actual / jnp.where(pred > 0, pred, 1.0), -1.0)
         accept = finite & (rho > 1e-4)
         # derivatives at the trial point only: a rejected step keeps (a, g) of x
-        j_new = jac_fn(x_new, args)
-        a_new = model_hessian(x_new, r_new, j_new)
-        g_new = j_new.T @ r_new
+        a_new, g_new, scale_new = model(x_new, r_new, jac_iter(x_new, args))
         lam_acc = lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         small_step = jnp.linalg.norm(dx) <= xtol * (xnorm(x) + xtol)
         small_dec = actual <= ftol * cost
@@ -349,20 +353,22 @@ def _lm_parts(fn, args, xtol, ftol, gtol, lambda0, hessian, jac, free):
         return dict(
             x=jnp.where(accept, x_new, x),
             r=jnp.where(accept, r_new, r),
-            j=jnp.where(accept, j_new, j),
             a=jnp.where(accept, a_new, a),
             g=jnp.where(accept, g_new, g),
             cost=jnp.where(accept, cost_new, cost),
             lam=jnp.where(accept, lam_acc, lam * nu),
             nu=jnp.where(accept, 2.0, nu * 2.0),
-            scale=jnp.where(accept, jnp.maximum(scale, jnp.diag(gram(j_new))), scale),
+            scale=jnp.where(accept, jnp.maximum(scale, scale_new), scale),
             it=state["it"] + 1,
             done=converged | stalled,
             status=jnp.where(converged, CONVERGED, jnp.where(stalled, STALLED, MAX_ITERATIONS)),
         )
 
     def finish(out):
-        return lm_result(out["x"], out["cost"], out["r"], out["j"], out["it"], out["status"])
+        # the Jacobian at the solution, evaluated once here rather than carried (and
+        # selected, M x P) through every iteration
+        jac_x = jac_masked(out["x"], args)
+        return lm_result(out["x"], out["cost"], out["r"], jac_x, out["it"], out["status"])
 
     return init, body, finish
 
