@@ -22,23 +22,59 @@ plane from it).
 from __future__ import annotations
 
 import functools
+import os
 from typing import Any, Callable
 
 import jax
 
 #: the XLA option that lists the YNNPACK fusion types to use (empty: none)
 YNN_OPTION = "xla_cpu_experimental_ynn_fusion_type"
+#: the XLA option for the SIMD width (bits) its CPU loops are vectorised for (XLA's default: 256)
+VECTOR_OPTION = "xla_cpu_prefer_vector_width"
+#: environment variable that sets :data:`VECTOR_OPTION` (``0``: XLA's default)
+VECTOR_ENV = "CONTACTJAX_VECTOR_WIDTH"
+
+
+def vector_width() -> int | None:
+    """The SIMD width (bits) kernels are compiled for: :data:`VECTOR_ENV` if set (``0``:
+    XLA's default, ``None``), else 512 on a CPU with AVX-512 (as numpy's dispatcher sees it),
+    else ``None``. On the 2-core AVX-512 machine of ``benchmarks/README.md`` (session 25) a
+    trial's analysis ran ~1.2x faster at 512 than at XLA's 256."""
+    env = os.environ.get(VECTOR_ENV, "").strip()
+    if env:
+        try:
+            bits = int(env)
+        except ValueError:
+            raise ValueError(f"{VECTOR_ENV}={env!r}: expected a width in bits (e.g. 256, 512) or 0") from None
+        if bits < 0:
+            raise ValueError(f"{VECTOR_ENV}={env!r}: expected a width in bits (e.g. 256, 512) or 0")
+        return bits or None
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as features
+    except ImportError:  # numpy < 2 or another layout: no guess
+        return None
+    return 512 if features.get("AVX512F") else None
+
+
+def _accepted(opts: dict[str, str]) -> bool:
+    """Whether this jaxlib compiles a one-operation program with ``opts``."""
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=opts).lower(1.0).compile()
+    except Exception:  # noqa: BLE001 - "No such compile option" (or any compile failure): go without
+        return False
+    return True
 
 
 @functools.cache
 def compiler_options() -> dict[str, str]:
-    """``{YNN_OPTION: ""}`` if this jaxlib accepts it (checked once, by compiling a
-    one-operation program), else ``{}`` (older jaxlibs have no YNNPACK fusions)."""
-    opts = {YNN_OPTION: ""}
-    try:
-        jax.jit(lambda x: x + 1, compiler_options=opts).lower(1.0).compile()
-    except Exception:  # noqa: BLE001 - "No such compile option" (or any compile failure): go without
-        return {}
+    """The kernels' compiler options, each kept if this jaxlib accepts it (checked once, by
+    compiling a one-operation program): ``YNN_OPTION: ""`` (no YNNPACK fusions; older jaxlibs
+    have none) and, where :func:`vector_width` gives one, ``VECTOR_OPTION``. Neither makes a
+    kernel's values depend on the thread count; the vector width changes their rounding."""
+    opts = {}
+    for key, value in ((YNN_OPTION, ""), (VECTOR_OPTION, vector_width())):
+        if value is not None and _accepted({key: str(value)}):
+            opts[key] = str(value)
     return opts
 
 
@@ -49,14 +85,23 @@ class _Jit:
     ``jax.jit``: JAX takes compiler options only at the top level, where the caller's own
     ``jit`` decides them."""
 
-    def __init__(self, fn: Callable, kwargs: dict[str, Any]):
+    def __init__(self, fn: Callable, kwargs: dict[str, Any], max_vector_width: int | None = None):
         self._fn, self._kwargs, self._jitted = fn, kwargs, None
+        self._max_width = max_vector_width
         self._nested = jax.jit(fn, **kwargs)
         functools.update_wrapper(self, fn)
 
+    def options(self) -> dict[str, str]:
+        """This kernel's compiler options: :func:`compiler_options`, its vector width capped
+        at ``max_vector_width``."""
+        opts = dict(compiler_options())
+        if self._max_width is not None and VECTOR_OPTION in opts:
+            opts[VECTOR_OPTION] = str(min(int(opts[VECTOR_OPTION]), self._max_width))
+        return opts
+
     def _get(self):
         if self._jitted is None:
-            self._jitted = jax.jit(self._fn, compiler_options=compiler_options() or None, **self._kwargs)
+            self._jitted = jax.jit(self._fn, compiler_options=self.options() or None, **self._kwargs)
         return self._jitted
 
     def __call__(self, *args, **kwargs):
@@ -73,9 +118,10 @@ class _Jit:
         return getattr(self._get(), name)
 
 
-def jit(fn: Callable | None = None, **kwargs: Any) -> Any:
+def jit(fn: Callable | None = None, *, max_vector_width: int | None = None, **kwargs: Any) -> Any:
     """``jax.jit`` (same keyword arguments) compiled with :func:`compiler_options`; also a
-    decorator, with or without arguments."""
+    decorator, with or without arguments. ``max_vector_width`` (bits) caps the SIMD width of
+    :func:`vector_width` for this kernel (one that measured slower with wider vectors)."""
     if fn is None:
-        return lambda f: _Jit(f, kwargs)
-    return _Jit(fn, kwargs)
+        return lambda f: _Jit(f, kwargs, max_vector_width)
+    return _Jit(fn, kwargs, max_vector_width)

@@ -44,16 +44,18 @@ from . import determinism
 _local = threading.local()
 
 
-def batchable(fn: Callable | None = None, *, static_argnames: Sequence[str] = ()):
+def batchable(fn: Callable | None = None, *, static_argnames: Sequence[str] = (),
+              max_vector_width: int | None = None):
     """Decorator: ``jax.jit(fn)`` (:func:`contactjax.determinism.jit`: the same values on any
     number of CPU threads) that joins the current :class:`Lockstep` batch, if any.
 
     Dynamic arguments must be positional; keyword arguments are static (they take part
-    in grouping and are passed to ``fn`` unchanged).
+    in grouping and are passed to ``fn`` unchanged). ``max_vector_width``: as
+    :func:`contactjax.determinism.jit`'s.
     """
     if fn is None:
-        return lambda f: batchable(f, static_argnames=static_argnames)
-    jitted = determinism.jit(fn, static_argnames=tuple(static_argnames))
+        return lambda f: batchable(f, static_argnames=static_argnames, max_vector_width=max_vector_width)
+    jitted = determinism.jit(fn, static_argnames=tuple(static_argnames), max_vector_width=max_vector_width)
 
     @wraps(fn)
     def wrapper(*args, **kwargs):

@@ -19,7 +19,7 @@ def _sum_sq(x):
 
 
 def test_kernels_compile_without_ynn_fusions():
-    if not determinism.compiler_options():
+    if determinism.YNN_OPTION not in determinism.compiler_options():
         pytest.skip("this jaxlib has no YNNPACK fusion option")
     x = jnp.asarray(np.random.default_rng(0).normal(size=(21, 1536)))
     ours = determinism.jit(_sum_sq).lower(x).compile().as_text()
@@ -69,3 +69,34 @@ def test_kernels_do_not_depend_on_the_thread_count():
     as in one on several. Under plain ``jax.jit`` (YNNPACK fusions) these differed."""
     one, all_cores = H.digests_on_one_and_on_all_cores(_CHILD)
     assert one == all_cores
+
+
+def test_vector_width_from_the_environment_or_the_cpu(monkeypatch):
+    monkeypatch.setenv(determinism.VECTOR_ENV, "256")
+    assert determinism.vector_width() == 256
+    monkeypatch.setenv(determinism.VECTOR_ENV, "0")
+    assert determinism.vector_width() is None
+    for bad in ("wide", "-512"):
+        monkeypatch.setenv(determinism.VECTOR_ENV, bad)
+        with pytest.raises(ValueError, match=determinism.VECTOR_ENV):
+            determinism.vector_width()
+    monkeypatch.delenv(determinism.VECTOR_ENV)
+    from numpy._core._multiarray_umath import __cpu_features__
+
+    assert determinism.vector_width() == (512 if __cpu_features__.get("AVX512F") else None)
+
+
+def test_a_kernel_caps_the_vector_width(monkeypatch):
+    """``max_vector_width`` lowers the process's width for one kernel, never raises it, and the
+    kernel compiles and computes the same sum with either width."""
+    if determinism.VECTOR_OPTION not in determinism.compiler_options():
+        pytest.skip("no vector width chosen on this machine (no AVX-512, or the option is unknown)")
+    width = int(determinism.compiler_options()[determinism.VECTOR_OPTION])
+    capped = determinism.jit(_sum_sq, max_vector_width=128)
+    wide = determinism.jit(_sum_sq, max_vector_width=4096)
+    assert capped.options()[determinism.VECTOR_OPTION] == str(min(width, 128))
+    assert wide.options()[determinism.VECTOR_OPTION] == str(width)
+    x = jnp.asarray(np.random.default_rng(1).normal(size=(21, 1536)))
+    ref = np.sum(np.asarray(x) ** 2, axis=0)
+    np.testing.assert_allclose(np.asarray(capped(x)), ref, rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(wide(x)), ref, rtol=1e-13)
