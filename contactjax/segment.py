@@ -245,7 +245,8 @@ def _face_gaps(p, rot, n, d, R, L):
     return jax.vmap(contacts.face_gap, in_axes=(0, 0, None, None, None, None))(p, rot, n, d, R, L)
 
 
-@batchable
+#: 256-bit vectors: this dense vmap-of-LM (24 starts, 4 parameters) ran 1.13x slower at 512
+@batchable(max_vector_width=256)
 def _face_profile_L(starts, n0, p, rot, mask):
     """Face fits with the peg length held at each start's L: (thetas (S, 5), costs (S,))."""
 
