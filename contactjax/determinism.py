@@ -39,16 +39,12 @@ def vector_width() -> int | None:
     """The SIMD width (bits) kernels are compiled for: :data:`VECTOR_ENV` if set (``0``:
     XLA's default, ``None``), else 512 on a CPU with AVX-512 (as numpy's dispatcher sees it),
     else ``None``. On the 2-core AVX-512 machine of ``benchmarks/README.md`` (session 25) a
-    trial's analysis ran ~1.2x faster at 512 than at XLA's 256."""
+    trial's analysis ran 1.13x faster at 512 than at XLA's 256 (one core, interleaved A/B)."""
     env = os.environ.get(VECTOR_ENV, "").strip()
     if env:
-        try:
-            bits = int(env)
-        except ValueError:
-            raise ValueError(f"{VECTOR_ENV}={env!r}: expected a width in bits (e.g. 256, 512) or 0") from None
-        if bits < 0:
+        if not env.isdigit():
             raise ValueError(f"{VECTOR_ENV}={env!r}: expected a width in bits (e.g. 256, 512) or 0")
-        return bits or None
+        return int(env) or None
     try:
         from numpy._core._multiarray_umath import __cpu_features__ as features
     except ImportError:  # numpy < 2 or another layout: no guess

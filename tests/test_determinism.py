@@ -81,9 +81,12 @@ def test_vector_width_from_the_environment_or_the_cpu(monkeypatch):
         with pytest.raises(ValueError, match=determinism.VECTOR_ENV):
             determinism.vector_width()
     monkeypatch.delenv(determinism.VECTOR_ENV)
-    from numpy._core._multiarray_umath import __cpu_features__
-
-    assert determinism.vector_width() == (512 if __cpu_features__.get("AVX512F") else None)
+    try:  # the kernel's own CPU flags, an independent source for the default
+        with open("/proc/cpuinfo") as f:
+            flags = {w for line in f if line.startswith("flags") for w in line.split()}
+    except OSError:
+        pytest.skip("no /proc/cpuinfo to check the AVX-512 default against")
+    assert determinism.vector_width() == (512 if "avx512f" in flags else None)
 
 
 def test_a_kernel_caps_the_vector_width(monkeypatch):
