@@ -31,6 +31,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from .chunking import map_blocks
+from .lmlanes import pad_lanes
 
 #: Candidate normals of the initial scan and the cap's half-angle (deg) around ``-mean(a)``.
 GRID_POINTS, GRID_DEG = 128, 30.0
@@ -398,6 +399,28 @@ def fit_face_batch(
     return map_blocks(lambda *a: _fit_face_lanes(*a, **kw), (p, rot, mask), chunk)
 
 
+#: bytes of a cache line: :func:`_odd_line_pad` pads the Newton phase's lanes to an odd number
+#: of them per row
+CACHE_LINE = 64
+
+
+def _odd_line_pad(lanes: int, itemsize: int) -> int:
+    """Lanes to add to ``lanes`` so that one row of them (one sample of every lane) spans an
+    odd number of whole cache lines.
+
+    Each sum over a window's samples reads its (M, lanes) operands a column of M rows at a
+    time; with rows a multiple of 4 kB apart (1,024 lanes of float64: 8 starts of 128
+    windows) those rows fall in the same few sets of the L1 cache and evict each other, and
+    compiled without YNNPACK (:mod:`contactjax.determinism`) the Newton phase ran 3x slower
+    (0.87 against 0.25 s on 1,500 windows, one core; ``benchmarks/README.md``, session 26).
+    With an odd number of lines the rows spread over all the sets. Whole lines are also
+    whole SIMD vectors.
+    """
+    per_line = max(1, CACHE_LINE // itemsize)
+    n_lines = -(-lanes // per_line)
+    return (n_lines + (1 - n_lines % 2)) * per_line - lanes
+
+
 def _fit_face_lanes(
     p: Float[Array, "W M 3"],
     rot: Float[Array, "W M 3 3"],
@@ -417,20 +440,29 @@ def _fit_face_lanes(
     P, A, w = D.P, D.A, D.w
     n0 = _scan_starts(D, nc, grid_points, grid_deg, starts, local_minima)  # (3, S, W)
 
-    def lanes(S):
-        return _Data(
-            jnp.broadcast_to(P[:, :, None], (3, M, S, W)).reshape(3, M, S * W),
-            jnp.broadcast_to(A[:, :, None], (3, M, S, W)).reshape(3, M, S * W),
-            jnp.broadcast_to(w[:, None], (M, S, W)).reshape(M, S * W),
+    def newton(S, n_start, iters, carry=None):
+        """``_newton`` on S starts of every window (lanes ``s W + w``), on lanes padded by
+        :func:`_odd_line_pad` (copies of the last lane, cropped from the result)."""
+        pad = _odd_line_pad(S * W, p.dtype.itemsize)
+        data = _Data(
+            pad_lanes(jnp.broadcast_to(P[:, :, None], (3, M, S, W)).reshape(3, M, S * W), pad),
+            pad_lanes(jnp.broadcast_to(A[:, :, None], (3, M, S, W)).reshape(3, M, S * W), pad),
+            pad_lanes(jnp.broadcast_to(w[:, None], (M, S, W)).reshape(M, S * W), pad),
         )
+        if n_start is not None:
+            n_start = pad_lanes(n_start.reshape(3, S * W), pad)
+        if carry is not None:
+            carry = jax.tree_util.tree_map(lambda x: pad_lanes(x, pad), carry)
+        out = _newton(data, n_start, iters, radius0, carry=carry)
+        return jax.tree_util.tree_map(lambda x: x[..., : S * W], out)
 
     S = starts
     if prune is None:
-        out = _newton(lanes(S), n0.reshape(3, S * W), iters, radius0)
+        out = newton(S, n0, iters)
     else:
         # all starts for a few iterations, then only the best ``keep`` of each window
         it_a, keep = prune
-        out = _newton(lanes(S), n0.reshape(3, S * W), it_a, radius0)
+        out = newton(S, n0, it_a)
         fS = out["f"].reshape(S, W)
         fS = jnp.where(jnp.isfinite(fS), fS, jnp.inf)
         sel = []
@@ -447,7 +479,7 @@ def _fit_face_lanes(
 
         carry = jax.tree_util.tree_map(gather, out)
         S = keep
-        out = _newton(lanes(S), None, iters - it_a, radius0, carry=carry)
+        out = newton(S, None, iters - it_a, carry=carry)
     fS = out["f"].reshape(S, W)
     best = jnp.argmin(jnp.where(jnp.isfinite(fS), fS, jnp.inf), axis=0)
 

@@ -176,6 +176,32 @@ def test_chunks_padding_and_masked_samples_do_not_change_results(windows, fitted
     np.testing.assert_allclose(np.asarray(other["cost"]), np.asarray(one["cost"]), rtol=1e-10)
 
 
+def test_odd_line_pad_against_enumeration():
+    """The pad is the smallest that makes a row of lanes an odd number of whole 64-byte lines."""
+    for itemsize in (4, 8):
+        per_line = 64 // itemsize
+        for lanes in range(1, 2100):
+            ref = next(q for q in range(4 * per_line)
+                       if (lanes + q) % per_line == 0 and ((lanes + q) // per_line) % 2 == 1)
+            assert F._odd_line_pad(lanes, itemsize) == ref, (lanes, itemsize)
+    assert F._odd_line_pad(1024, 8) == 8 and F._odd_line_pad(384, 8) == 8 and F._odd_line_pad(1032, 8) == 0
+
+
+def test_newton_lane_padding_does_not_change_results(windows, fitted, monkeypatch):
+    """Without the cache-line pad (and with a longer one) every window's fit is the same to
+    rounding: the pad lanes are copies that are cropped, not mixed in. Its 8 windows x 8 starts
+    (64 lanes, 8 lines) are padded to 72 lanes by default."""
+    p, rot, mask, _, _ = windows
+    args = (jnp.asarray(p), jnp.asarray(rot), jnp.asarray(mask))
+    assert F._odd_line_pad(8 * F.STARTS, 8) == 8
+    for pad in (0, 24):
+        monkeypatch.setattr(F, "_odd_line_pad", lambda lanes, itemsize, pad=pad: pad)
+        other = jax.jit(lambda *a: F.fit_face_batch(*a))(*args)  # a new function: traced again
+        np.testing.assert_allclose(np.asarray(other["cost"]), np.asarray(fitted["cost"]), rtol=1e-10)
+        for key in ("d", "R", "L", "n"):
+            np.testing.assert_allclose(np.asarray(other[key]), np.asarray(fitted[key]), rtol=1e-6, atol=1e-12)
+
+
 def test_fit_face_windows_varpro_uses_the_batched_solver(windows, fitted):
     p, rot, mask, data, truths = windows
     win = E.Windows(p=jnp.asarray(p), rot=jnp.asarray(rot), mask=jnp.asarray(mask))
