@@ -123,3 +123,31 @@ def test_bench_batch_runs_the_batch_and_reports_its_rows(tmp_path, capsys):
     assert rep["compile_s"] >= 0 and rep["baseline_s_per_trial"] > 0
     text = capsys.readouterr().out
     assert "| 2 | 1 |" in text and "target 1,000 trials" in text
+
+
+def test_bench_estimator_runs_and_its_own_checks_hold(tmp_path, capsys):
+    """bench_estimator.py end to end on 64 windows (no optimistix, no scaling table): its JSON
+    holds every row, the hand-written numpy Jacobians agree with jax.jacfwd, our costs
+    recomputed in numpy agree with the solvers' rms, and the closed-form inserted model is at
+    the tight scipy reference's minimum on every checked window."""
+    pytest.importorskip("scipy")
+    import json
+
+    B = _load("bench_estimator")
+    out = tmp_path / "est.json"
+    B.main(["--windows", "64", "--chunk", "32", "--quality-windows", "16", "--scipy-windows", "4",
+            "--repeats", "1", "--scipy-repeats", "1", "--face-iters-extra", "0", "--scaling", "",
+            "--no-optimistix", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert "| ours fit_face_windows varpro (m2) |" in text and "| scipy lm loop (m2) |" in text
+    d = json.loads(out.read_text())
+    assert d["windows"]["N"] == 64
+    assert d["jacobian"]["max_rel_err_vs_jacfwd"] < 1e-8
+    ours = d["ours"]
+    assert ours["cost_vs_rms_max_rel"]["face"] < 1e-6
+    assert max(ours["cost_vs_rms_max_rel"]["wall"], ours["cost_vs_rms_max_rel"]["inserted"]) < 1e-9
+    assert ours["normal_check_max_abs"] < 1e-12
+    assert ours["quality"]["inserted"]["all"]["n"] == 16
+    assert ours["quality"]["inserted"]["all"]["match"] == 1.0
+    for row in ("face", "hole", "total"):
+        assert ours[row]["fits_per_s"] > 0 and ours[row]["ratio_vs_scipy"] > 0
