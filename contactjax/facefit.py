@@ -411,7 +411,7 @@ def _odd_line_pad(lanes: int, itemsize: int) -> int:
     Each sum over a window's samples reads its (M, lanes) operands a column of M rows at a
     time; with rows a multiple of 4 kB apart (1,024 lanes of float64: 8 starts of 128
     windows) those rows fall in the same few sets of the L1 cache and evict each other, and
-    compiled without YNNPACK (:mod:`contactjax.determinism`) the Newton phase ran 3x slower
+    compiled without YNNPACK (:mod:`contactjax.determinism`) the fit ran 3.5x slower
     (0.87 against 0.25 s on 1,500 windows, one core; ``benchmarks/README.md``, session 26).
     With an odd number of lines the rows spread over all the sets. Whole lines are also
     whole SIMD vectors.

@@ -10,6 +10,7 @@ checked.
 from __future__ import annotations
 
 import importlib.util
+import json
 import pathlib
 
 import numpy as np
@@ -49,7 +50,6 @@ def test_bench_hmm_core_agrees_with_references(m):
 def test_check_cpu_concurrency_script_runs_and_reports(tmp_path):
     """`benchmarks/check_cpu_concurrency.py` on a size that has always run concurrently
     here (16 windows): both threads finish every call, the JSON says so, exit status 0."""
-    import json
     import subprocess
     import sys
 
@@ -71,7 +71,6 @@ def test_bench_hmm_sharded_row_decodes_the_same_paths(tmp_path):
     script's own process): the K = 4 batch gets a sharded row whose paths equal
     hmmlearn's, and the script's checks pass (exit 0)."""
     pytest.importorskip("hmmlearn")
-    import json
     import subprocess
     import sys
 
@@ -92,7 +91,6 @@ def test_bench_hmm_sharded_row_decodes_the_same_paths(tmp_path):
 def test_bench_results_io_writes_the_same_bytes_as_the_standard_library(tmp_path, capsys):
     """`benchmarks/bench_results_io.py --synthetic` on a short stand-in trial: both writers'
     files are byte-identical (the script's own check, exit status 0) and the table renders."""
-    import json
 
     B = _load("bench_results_io")
     out = tmp_path / "io.json"
@@ -109,7 +107,6 @@ def test_bench_batch_runs_the_batch_and_reports_its_rows(tmp_path, capsys):
     analyze() loop baseline and the timed `run_batch` (which raises if any trial fails) all run,
     and the JSON and the table report what was timed. Timings are not checked, only that they
     are consistent with each other (the headline figures in README come from this script)."""
-    import json
 
     B = _load("bench_batch")
     out = tmp_path / "bb.json"
@@ -131,8 +128,6 @@ def test_bench_estimator_runs_and_its_own_checks_hold(tmp_path, capsys):
     recomputed in numpy agree with the solvers' rms, and the closed-form inserted model is at
     the tight scipy reference's minimum on every checked window."""
     pytest.importorskip("scipy")
-    import json
-
     B = _load("bench_estimator")
     out = tmp_path / "est.json"
     B.main(["--windows", "64", "--chunk", "32", "--quality-windows", "16", "--scipy-windows", "4",
