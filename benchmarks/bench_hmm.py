@@ -26,6 +26,10 @@ With ``--devices N`` the K = 4 batch is also decoded by ``hmm.batched_viterbi`` 
 its trials split over N devices by ``jax.shard_map`` (on the CPU: N host devices, set
 before JAX starts), its paths checked against hmmlearn's.
 
+For the K = 4 batch, a loop over time that only reads each step's emissions (no
+decoding; `read_floor`) is timed too, on one device and on ``--devices``: the least a
+decoder that steps through time spends on this input, beside the 10x target.
+
 Timing: compile = first call minus the best steady call; steady = best of
 ``--repeats`` calls (the machine is shared; best-of-k is the least disturbed).
 Ratios are from the same run. Run from the repository root::
@@ -178,6 +182,27 @@ def ours_sharded(n_devices: int):
     return fn, lambda x: jax.device_put(x, NamedSharding(mesh, spec))
 
 
+def read_floor(devices: int = 1):
+    """``(jit(f), put)``: ``f(le)`` runs a loop over time that only reads each step's (B, K)
+    emissions from the (B, T, K) input, in time order as a decoder must, and keeps their
+    running maximum (so nothing is optimised away; it returns ``le.max(axis=1)``). Its time
+    bounds any decoder that steps through time on this input; ``devices > 1`` splits the
+    trials over that many devices as ``ours_sharded`` does."""
+
+    def f(le):
+        def body(t, acc):
+            return jnp.maximum(acc, jax.lax.dynamic_index_in_dim(le, t, 1, keepdims=False))
+
+        return jax.lax.fori_loop(1, le.shape[1], body, le[:, 0])
+
+    if devices <= 1:
+        return jax.jit(f), jnp.asarray
+    mesh = Mesh(np.array(jax.devices()[:devices]), ("trials",))
+    spec = PartitionSpec("trials")
+    fn = jax.jit(jax.shard_map(f, mesh=mesh, in_specs=(spec,), out_specs=spec, check_vma=False))
+    return fn, lambda x: jax.device_put(x, NamedSharding(mesh, spec))
+
+
 def dynamax_fns():
     from dynamax.hidden_markov_model import hmm_posterior_mode, hmm_smoother
 
@@ -255,6 +280,14 @@ def run_case(name, pi, A, le, repeats, do_dynamax=True, do_fb=True, skip_slow_s=
         c, t, ts, (p_sh, _) = best_of(lambda: f_sh(jlpi, jlA, sle), repeats)
         row["viterbi_sharded"] = dict(compile_s=c - t, steady_s=t, all_s=ts, devices=devices)
         row["viterbi_sharded_paths_equal_hmmlearn"] = bool(np.array_equal(np.asarray(p_sh), p_hl))
+    if batch and base is None:
+        # the least any time-stepped decoder spends on this input: reading it, step by step
+        for n_dev in sorted({1, devices}):
+            f_fl, put = read_floor(n_dev)
+            x = put(le)
+            c, t, ts, mx = best_of(lambda f_fl=f_fl, x=x: f_fl(x), repeats)
+            row[f"read_floor_{n_dev}"] = dict(steady_s=t, all_s=ts, devices=n_dev,
+                                              value_ok=bool(np.array_equal(np.asarray(mx), le.max(axis=1))))
     if base is not None:
         pi4, A4, m = base
         s_vit, s_bvit = ours_structured_fns(m)
@@ -308,6 +341,8 @@ def check_row(row, ll_rtol=1e-9, post_atol=1e-6, post_atol_dynamax=1e-5):
     grow = max(1.0, T / 1e4)
     post_atol, post_atol_dynamax = post_atol * grow, post_atol_dynamax * grow
     bad = []
+    for k in [k for k in row if k.startswith("read_floor_") and not row[k]["value_ok"]]:
+        bad.append(f"{k}: wrong maximum")
     for k in ("viterbi_paths_equal_hmmlearn", "viterbi_paths_equal_dynamax",
               "viterbi_structured_paths_equal_hmmlearn", "viterbi_sharded_paths_equal_hmmlearn"):
         if k in row and not row[k]:
@@ -454,6 +489,11 @@ def main(argv=None):
             if "viterbi_dynamax" in r:
                 msg += f", {r['viterbi_dynamax']['steady_s'] / o:.1f}x dynamax (target >= 5x)"
             print(msg + f"; {B * T / o / 1e6:.1f} M samples/s")
+        for k in [k for k in r if k.startswith("read_floor_")]:
+            fl = r[k]["steady_s"]
+            print(f"- {r['case']} K={r['shape'][-1]}: a loop that only reads each step's emissions takes "
+                  f"{fl * 1e3:.2f} ms on {r[k]['devices']} device(s); 10x hmmlearn would be "
+                  f"{h / 10 * 1e3:.2f} ms, i.e. {h / 10 / fl:.1f}x that reading time")
         if "viterbi_structured" in r:
             o = r["viterbi_structured"]["steady_s"]
             msg = f"- {r['case']} K={r['shape'][-1]} Viterbi, structured min-duration decoder: {h / o:.1f}x hmmlearn"

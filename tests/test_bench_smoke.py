@@ -42,6 +42,12 @@ def test_bench_hmm_core_agrees_with_references(m):
         row = B.run_case("smoke", pi, A, le, repeats=1)
         assert B.check_row(row) == []
         assert row["viterbi_paths_equal_hmmlearn"] and row["viterbi_paths_equal_dynamax"]
+        if batch:  # the read-only loop's running maximum is checked, and a wrong one reported
+            assert row["read_floor_1"]["value_ok"] is True and row["read_floor_1"]["steady_s"] > 0
+            bad = dict(row, read_floor_1=dict(row["read_floor_1"], value_ok=False))
+            assert B.check_row(bad) == [f"smoke K={4 * m}: read_floor_1: wrong maximum"]
+        else:
+            assert not any(k.startswith("read_floor") for k in row)
         rows.append(row)
     table = B.table(rows)
     assert table.count("\n") == 1 + 2 * len(rows)
@@ -85,7 +91,8 @@ def test_bench_hmm_sharded_row_decodes_the_same_paths(tmp_path):
     k4 = [r for r in rows if r["case"].startswith("batch") and r["shape"][-1] == 4]
     assert len(k4) == 1 and k4[0]["viterbi_sharded"]["devices"] == 2
     assert k4[0]["viterbi_sharded_paths_equal_hmmlearn"] is True
-    assert "Viterbi, sharded" in proc.stdout
+    assert k4[0]["read_floor_2"]["devices"] == 2 and k4[0]["read_floor_2"]["value_ok"] is True
+    assert "Viterbi, sharded" in proc.stdout and "only reads each step's emissions" in proc.stdout
 
 
 def test_bench_results_io_writes_the_same_bytes_as_the_standard_library(tmp_path, capsys):
