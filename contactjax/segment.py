@@ -990,11 +990,11 @@ def _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, n_hyp=24, gr
     thg, g = np.asarray(thg), np.asarray(g)
     a = poses.rot[:, :, 2]
     normals_g = np.asarray(_normals_from_angles(thg[:, :2], n0))
-    ranked = _rank_planes(poses.p, a, valid, thg, g, normals_g, sigma0, keep)
+    ranked = _rank_planes(poses.p, a, valid, thg, g, normals_g, sigma0, keep, centres=idx)
     return [(normals_g[h], np.array([0.0, 0.0, thg[h, 2], thg[h, 3], thg[h, 4]]), g[h]) for _, h in ranked]
 
 
-def _plane_score(p, a, valid, n, gh, R, L, sigma0):
+def _plane_score(p, a, valid, n, gh, R, L, sigma0, label: str = ""):
     """Pass 1's score of one grown plane hypothesis (normal ``n``, peg ``R``, ``L`` (m), its face
     gaps ``gh`` (N,) m at the samples' positions ``p`` (N, 3) and axes ``a`` (N, 3)), or
     ``None`` when it has fewer than 8 inliers or they do not rest on a face the peg points into.
@@ -1002,7 +1002,7 @@ def _plane_score(p, a, valid, n, gh, R, L, sigma0):
     Score = inliers (within 3 sigma of the plane, on a face the peg points into) that are
     not over the hole, minus twice the samples below the plane outside one hole-sized disk
     (with fewer than 3 samples below the plane: the inliers, nothing subtracted). It is at
-    most the number of inliers.
+    most the number of inliers. ``label`` names the hypothesis in the ``CONTACTJAX_DEBUG`` line.
     """
     # the bottom rim can only rest on a face the peg points into (tilt < 60 deg)
     into = -(a @ n) > 0.5
@@ -1025,12 +1025,12 @@ def _plane_score(p, a, valid, n, gh, R, L, sigma0):
         ql = q - np.outer(q @ n, n)
         n_on = int(np.sum(np.linalg.norm(ql - centre, axis=1) > 0.9 * R))
     if _DEBUG:
-        print(f"   hyp: n {np.round(n, 3)} R {R * 1e3:.2f} L {L * 1e3:.1f} on {n_on}/{int(inl.sum())} far {far} "
+        print(f"   hyp{label}: n {np.round(n, 3)} R {R * 1e3:.2f} L {L * 1e3:.1f} on {n_on}/{int(inl.sum())} far {far} "
               f"score {n_on - 2.0 * far}")
     return n_on - 2.0 * far
 
 
-def _rank_planes(p, a, valid, thg, g, normals, sigma0, keep):
+def _rank_planes(p, a, valid, thg, g, normals, sigma0, keep, centres=None):
     """The grown hypotheses (``thg`` (H, 5) = [beta1, beta2, d, R, L], face gaps ``g`` (H, N) m,
     unit ``normals`` (H, 3)) with a physical peg (0.5 mm < R < 5 cm, 5 mm < L < 1 m) and a
     :func:`_plane_score`, as ``(score, h)`` best first (ties: lower ``h`` first).
@@ -1039,6 +1039,8 @@ def _rank_planes(p, a, valid, thg, g, normals, sigma0, keep):
     decreasing order of that count, and scoring stops when the next count is below the
     ``keep``-th best score: those left cannot be among the best ``keep``. The list holds at
     least the best ``keep`` of all hypotheses, exactly as scoring every one would order them.
+    ``centres`` (H,) int, optional: the sample at the centre of the window each hypothesis
+    was grown from, named with ``h`` in the ``CONTACTJAX_DEBUG`` lines.
     """
     # an upper bound of every hypothesis' inlier count (the threshold on the tilt loosened
     # by far more than the rounding of the same products computed another way)
@@ -1051,7 +1053,10 @@ def _rank_planes(p, a, valid, thg, g, normals, sigma0, keep):
     for h in cands:
         if len(ranked) >= keep and bound[h] < sorted(r[0] for r in ranked)[-keep]:
             break
-        score = _plane_score(p, a, valid, normals[h], g[h], R[h], L[h], sigma0)
+        label = ""
+        if _DEBUG:
+            label = f" {h}" + ("" if centres is None else f" (window at sample {int(centres[h])})")
+        score = _plane_score(p, a, valid, normals[h], g[h], R[h], L[h], sigma0, label)
         if score is not None:
             ranked.append((score, int(h)))
     ranked.sort(key=lambda x: (-x[0], x[1]))

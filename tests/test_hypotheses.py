@@ -275,12 +275,13 @@ def test_grow_method_errors():
         AnalysisConfig(grow_method="bfgs")
 
 
-def test_plane_ranking_scores_only_what_the_best_need(face_trial):
+def test_plane_ranking_scores_only_what_the_best_need(face_trial, monkeypatch, capsys):
     """Pass 1's ranking of plane hypotheses (`segment._rank_planes`, which stops scoring once
     the rest cannot reach the best `keep`) against scoring every hypothesis and sorting:
     the same best `keep`, in the same order, ties included (duplicated hypotheses), with
     unphysical pegs and non-finite gaps left out; and it does stop early."""
     from contactjax.geometry import tangent_basis
+    from contactjax import segment
     from contactjax.segment import _plane_score, _rank_planes
 
     tr, poses = face_trial
@@ -322,6 +323,15 @@ def test_plane_ranking_scores_only_what_the_best_need(face_trial):
         assert got[:keep] == brute[:keep], keep
         assert all(x in brute for x in got)
     assert len(_rank_planes(p, a, valid, thg, g, normals, sigma, 1)) < len(brute)
+
+    # CONTACTJAX_DEBUG: each scored hypothesis' line names it and the window it grew from
+    monkeypatch.setattr(segment, "_DEBUG", True)
+    centres = 3 * np.arange(H) + 7
+    assert _rank_planes(p, a, valid, thg, g, normals, sigma, H, centres=centres) == brute
+    lines = [s for s in capsys.readouterr().out.splitlines() if s.strip().startswith("hyp")]
+    assert len(lines) == len(brute)  # one for each hypothesis with a score
+    for h in {brute[0][1], brute[1][1], brute[-1][1]}:
+        assert sum(s.strip().startswith(f"hyp {h} (window at sample {3 * h + 7}):") for s in lines) == 1
 
 
 def test_grow_subset_tiers_equal_one_subset_refit(face_trial):
