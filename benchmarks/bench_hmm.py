@@ -169,17 +169,24 @@ def ours_fns():
     return vit, bvit, post, bpost
 
 
-def ours_sharded(n_devices: int):
-    """``(jit(shard_map(hmm.batched_viterbi)), put)`` over the first ``n_devices`` devices:
-    each device decodes its share of the trials; ``put`` shards a (B, T, K) array."""
+def split_trials(fn, n_devices: int, n_shared: int = 0):
+    """``(jit(shard_map(fn)), put)`` over the first ``n_devices`` devices: ``fn``'s first
+    ``n_shared`` arguments are replicated, the rest and every output are split along the trial
+    axis (each device runs ``fn`` on its share); ``put`` shards a (B, ...) array that way."""
     devs = jax.devices()[:n_devices]
     if len(devs) < n_devices:
         raise SystemExit(f"--devices {n_devices}: JAX sees {len(jax.devices())} device(s)")
     mesh = Mesh(np.array(devs), ("trials",))
     spec = PartitionSpec("trials")
-    fn = jax.jit(jax.shard_map(hmm.batched_viterbi, mesh=mesh, in_specs=(PartitionSpec(), PartitionSpec(), spec),
-                               out_specs=(spec, spec), check_vma=False))
+    fn = jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=(PartitionSpec(),) * n_shared + (spec,),
+                               out_specs=spec, check_vma=False))
     return fn, lambda x: jax.device_put(x, NamedSharding(mesh, spec))
+
+
+def ours_sharded(n_devices: int):
+    """``(jit(shard_map(hmm.batched_viterbi)), put)`` over the first ``n_devices`` devices:
+    each device decodes its share of the trials; ``put`` shards a (B, T, K) array."""
+    return split_trials(hmm.batched_viterbi, n_devices, n_shared=2)
 
 
 def read_floor(devices: int = 1):
@@ -197,10 +204,7 @@ def read_floor(devices: int = 1):
 
     if devices <= 1:
         return jax.jit(f), jnp.asarray
-    mesh = Mesh(np.array(jax.devices()[:devices]), ("trials",))
-    spec = PartitionSpec("trials")
-    fn = jax.jit(jax.shard_map(f, mesh=mesh, in_specs=(spec,), out_specs=spec, check_vma=False))
-    return fn, lambda x: jax.device_put(x, NamedSharding(mesh, spec))
+    return split_trials(f, devices)
 
 
 def dynamax_fns():
