@@ -281,7 +281,7 @@ def _lm_parts(fn, args, xtol, ftol, gtol, lambda0, hessian, jac, free):
     if free is not None:
         free = jnp.asarray(free, bool)
     jac_masked = jac_fn if free is None else (lambda x, a: jnp.where(free, jac_fn(x, a), 0.0))
-    hess_fn = jax.jacfwd(jac_masked)
+    hess_fn = jax.jacfwd(jac_masked) if hessian == "exact" else None  # second derivatives: exact only
     # Gauss-Newton with `free`: the iterations use the whole Jacobian and zero the held rows
     # and columns of J^T J and J^T r (P x P: the same sums, without an M x P masked copy)
     mask_late = free is not None and hessian == "gauss-newton"
