@@ -12,8 +12,9 @@ What it measures (one run, same machine, ratios in the same run):
    ``jax.distributed`` run, each process pinned to its share of the cores, taking every
    N-th trial). Each process first analyses two warm-up trials (its compile), waits until
    all have, then times its share; the figure is the span from the first start to the
-   last end. The command itself is also timed end to end, compile included
-   (``--cli-too``).
+   last end. Every trial's result must equal the one-process run's (bitwise, timings
+   apart): the row lists the trials that differ, and the script then exits with status
+   1. The command itself is also timed end to end, compile included (``--cli-too``).
 3. ``--long``: one trial of ``--long-samples`` samples at ``--long-rate`` Hz analysed
    in a fresh subprocess: wall time and the process's peak resident memory
    (VmHWM from ``/proc/self/status``), so the figure is that trial's alone.
@@ -155,7 +156,25 @@ def time_processes(n_proc: int, warm: Path, folder: Path, tmp: Path, config: Ana
     if failed:
         raise RuntimeError(f"{len(failed)} trials failed, first: {failed[0]}")
     span = max(p["end"] for p in parts) - min(p["start"] for p in parts)
-    return {"seconds": span, "cpu_s": sum(p["cpu_s"] for p in parts), "processes": parts}
+    return {"seconds": span, "cpu_s": sum(p["cpu_s"] for p in parts), "processes": parts,
+            "results": Path(spec["out"]) / "results"}
+
+
+def differing_results(a: Path, b: Path) -> list[str]:
+    """Names of the trials whose result JSONs differ between folders ``a`` and ``b`` (their
+    ``timings`` apart), or that only one of them holds."""
+    names = sorted({f.name for f in a.glob("*.json")} | {f.name for f in b.glob("*.json")})
+    bad = []
+    for name in names:
+        fa, fb = a / name, b / name
+        if not (fa.is_file() and fb.is_file()):
+            bad.append(Path(name).stem)
+            continue
+        ra, rb = json.loads(fa.read_text()), json.loads(fb.read_text())
+        ra.pop("timings", None), rb.pop("timings", None)
+        if ra != rb:
+            bad.append(Path(name).stem)
+    return bad
 
 
 def time_cli(n_proc: int, folder: Path, out: Path) -> float:
@@ -309,8 +328,13 @@ def main(argv=None) -> int:
                     row = {"trials": n, "processes": args.processes, "seconds": dt, "trials_per_s": n / dt,
                            "s_per_trial": dt / n, "speedup_vs_loop": base_per_trial / (dt / n),
                            "cores_used": pr["cpu_s"] / dt, "per_process": pr["processes"]}
+                    # the processes must compute what the one process did (bitwise, timings apart)
+                    differ = differing_results(tmp / f"out{n}", pr["results"])
+                    row["results_differ_from_one_process"] = differ
                     report["rows"].append(row)
-                    print(f"  {n} trials over {args.processes} processes: {dt:.1f} s", flush=True)
+                    print(f"  {n} trials over {args.processes} processes: {dt:.1f} s; results "
+                          + (f"DIFFER from one process's for {len(differ)} trials" if differ
+                             else "identical to one process's"), flush=True)
                     if args.cli_too:
                         dt = time_cli(args.processes, folder, tmp / f"cli{n}")
                         report.setdefault("cli_end_to_end", []).append(
@@ -360,7 +384,11 @@ def main(argv=None) -> int:
                   f"{lg['peak_rss_mb']:.0f} MB (target <= 2048 MB: {'met' if lg['peak_rss_mb'] <= 2048 else 'NOT met'})")
     if args.out:
         Path(args.out).write_text(json.dumps(report, indent=2))
-    return 0
+    differ = [r for r in report["rows"] if r.get("results_differ_from_one_process")]
+    for r in differ:
+        print(f"CHECK FAILED: over {r['processes']} processes, {len(r['results_differ_from_one_process'])} of "
+              f"{r['trials']} trials' results differ from one process's, first: {r['results_differ_from_one_process'][0]}")
+    return 1 if differ else 0
 
 
 if __name__ == "__main__":

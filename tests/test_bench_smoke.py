@@ -153,3 +153,44 @@ def test_bench_estimator_runs_and_its_own_checks_hold(tmp_path, capsys):
     assert ours["quality"]["inserted"]["all"]["match"] == 1.0
     for row in ("face", "hole", "total"):
         assert ours[row]["fits_per_s"] > 0 and ours[row]["ratio_vs_scipy"] > 0
+
+
+@pytest.mark.slow  # bench_batch.py --processes 2 runs the same path on 1,000 trials
+def test_bench_batch_over_two_processes_gives_the_one_process_results(tmp_path, capsys):
+    """`benchmarks/bench_batch.py --processes 2` on four short trials: two pinned JAX
+    processes each warm up, wait for the other and time their half. The row accounts for
+    every trial in the two shares, its span covers both, and every result equals the
+    one-process run's (the script's own check; it would exit 1 otherwise)."""
+
+    B = _load("bench_batch")
+    out = tmp_path / "bb.json"
+    args = ["--sizes", "4", "--baseline", "1", "--duration", "8", "--distinct", "2", "--processes", "2"]
+    assert B.main(args + ["--out", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    one, two = rep["rows"]
+    assert "processes" not in one and two["processes"] == 2 and two["trials"] == 4
+    parts = two["per_process"]
+    assert sorted(p["process"] for p in parts) == [0, 1]
+    assert [p["trials"] for p in parts] == [2, 2] and all(p["failed"] == [] for p in parts)
+    span = max(p["end"] for p in parts) - min(p["start"] for p in parts)
+    assert two["seconds"] == pytest.approx(span)
+    assert two["results_differ_from_one_process"] == []
+    assert "identical to one process's" in capsys.readouterr().out
+
+
+def test_bench_batch_differing_results_names_the_trials(tmp_path):
+    """bench_batch's check of the processes' results against one process's: equal files but
+    for their timings pass; a changed state, a missing file and an extra file are named."""
+
+    B = _load("bench_batch")
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    base = {"name": "x", "states": [1, 2, 2], "timings": {"total_s": 1.0}}
+    for name in ("t0", "t1", "t2"):
+        (a / f"{name}.json").write_text(json.dumps(dict(base, name=name)))
+        (b / f"{name}.json").write_text(json.dumps(dict(base, name=name, timings={"total_s": 2.0})))
+    assert B.differing_results(a, b) == []
+    (b / "t1.json").write_text(json.dumps(dict(base, name="t1", states=[1, 2, 3])))
+    (b / "t2.json").unlink()
+    (b / "t3.json").write_text(json.dumps(dict(base, name="t3")))
+    assert B.differing_results(a, b) == ["t1", "t2", "t3"]
