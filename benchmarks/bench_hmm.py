@@ -4,7 +4,8 @@
 What it measures, in one run and on the same log emissions:
 
 - **Viterbi**: ours ``jax.jit(hmm.viterbi)`` (single sequence) and
-  ``jax.jit(hmm.batched_viterbi)`` (batch); hmmlearn ``_hmmc.viterbi`` (the C++
+  ``jax.jit(hmm.batched_viterbi)`` (batch), compiled with the pipeline's CPU options
+  (``OURS_OPTIONS``); hmmlearn ``_hmmc.viterbi`` (the C++
   routine behind ``GaussianHMM.decode(algorithm="viterbi")``, fixed parameters, a
   Python loop over the batch); dynamax ``hmm_posterior_mode`` under
   ``jax.jit`` (single) and ``jax.jit(jax.vmap(...))`` (batch).
@@ -70,7 +71,17 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
-from contactjax import hmm, task  # noqa: E402
+from contactjax import determinism, hmm, task  # noqa: E402
+
+#: ours is compiled as the pipeline compiles its kernels (contactjax.determinism.jit's
+#: options: no YNNPACK fusions, 512-bit vectors where the CPU has them; 1.2x on the K = 4
+#: batch). dynamax runs under plain jax.jit: the same options made it ~10 % slower.
+OURS_OPTIONS = determinism.compiler_options() or None
+
+
+def ours_jit(fn):
+    """``jax.jit(fn)`` with :data:`OURS_OPTIONS`."""
+    return jax.jit(fn, compiler_options=OURS_OPTIONS)
 
 
 # --------------------------------------------------------------------------- models and data
@@ -147,6 +158,7 @@ def machine_info():
     return dict(
         platform=platform.platform(), cpu=cpu, cpu_count=os.cpu_count(), cpus_usable=aff,
         load_avg_1min=load, python=platform.python_version(), devices=[str(d) for d in jax.devices()],
+        ours_compiler_options=OURS_OPTIONS,
         **vers,
     )
 
@@ -156,16 +168,16 @@ def machine_info():
 
 def ours_structured_fns(m: int):
     """Ours for the duration-expanded chain: the structured decoder on the 4-state model."""
-    vit = jax.jit(lambda li, lt, le: hmm.viterbi_min_duration(li, lt, le, m, substates=True))
-    bvit = jax.jit(lambda li, lt, le: hmm.batched_viterbi_min_duration(li, lt, le, m, substates=True))
+    vit = ours_jit(lambda li, lt, le: hmm.viterbi_min_duration(li, lt, le, m, substates=True))
+    bvit = ours_jit(lambda li, lt, le: hmm.batched_viterbi_min_duration(li, lt, le, m, substates=True))
     return vit, bvit
 
 
 def ours_fns():
-    vit = jax.jit(hmm.viterbi)
-    bvit = jax.jit(hmm.batched_viterbi)
-    post = jax.jit(hmm.posteriors)
-    bpost = jax.jit(jax.vmap(hmm.posteriors, in_axes=(None, None, 0)))
+    vit = ours_jit(hmm.viterbi)
+    bvit = ours_jit(hmm.batched_viterbi)
+    post = ours_jit(hmm.posteriors)
+    bpost = ours_jit(jax.vmap(hmm.posteriors, in_axes=(None, None, 0)))
     return vit, bvit, post, bpost
 
 
@@ -178,8 +190,8 @@ def split_trials(fn, n_devices: int, n_shared: int = 0):
         raise SystemExit(f"--devices {n_devices}: JAX sees {len(jax.devices())} device(s)")
     mesh = Mesh(np.array(devs), ("trials",))
     spec = PartitionSpec("trials")
-    fn = jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=(PartitionSpec(),) * n_shared + (spec,),
-                               out_specs=spec, check_vma=False))
+    fn = ours_jit(jax.shard_map(fn, mesh=mesh, in_specs=(PartitionSpec(),) * n_shared + (spec,),
+                                out_specs=spec, check_vma=False))
     return fn, lambda x: jax.device_put(x, NamedSharding(mesh, spec))
 
 
@@ -203,7 +215,7 @@ def read_floor(devices: int = 1):
         return jax.lax.fori_loop(1, le.shape[1], body, le[:, 0])
 
     if devices <= 1:
-        return jax.jit(f), jnp.asarray
+        return ours_jit(f), jnp.asarray
     return split_trials(f, devices)
 
 
@@ -440,6 +452,8 @@ def main(argv=None):
           f"| 1-min load {mi['load_avg_1min']:.1f}")
     print(f"- software: python {mi['python']}, jax {mi['jax']} ({', '.join(mi['devices'])}), "
           f"hmmlearn {mi['hmmlearn']}, dynamax {mi['dynamax']}, numpy {mi['numpy']}")
+    print(f"- ours compiled with {OURS_OPTIONS} (contactjax.determinism.compiler_options, as the pipeline); "
+          "dynamax under plain jax.jit")
     rng = np.random.default_rng(args.seed)
     rows = []
     cases = []
