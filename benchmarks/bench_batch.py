@@ -384,11 +384,11 @@ def main(argv=None) -> int:
                   f"{lg['peak_rss_mb']:.0f} MB (target <= 2048 MB: {'met' if lg['peak_rss_mb'] <= 2048 else 'NOT met'})")
     if args.out:
         Path(args.out).write_text(json.dumps(report, indent=2))
-    differ = [r for r in report["rows"] if r.get("results_differ_from_one_process")]
-    for r in differ:
+    bad_rows = [r for r in report["rows"] if r.get("results_differ_from_one_process")]
+    for r in bad_rows:
         print(f"CHECK FAILED: over {r['processes']} processes, {len(r['results_differ_from_one_process'])} of "
               f"{r['trials']} trials' results differ from one process's, first: {r['results_differ_from_one_process'][0]}")
-    return 1 if differ else 0
+    return 1 if bad_rows else 0
 
 
 if __name__ == "__main__":

@@ -73,15 +73,10 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
 from contactjax import determinism, hmm, task  # noqa: E402
 
-#: ours is compiled as the pipeline compiles its kernels (contactjax.determinism.jit's
-#: options: no YNNPACK fusions, 512-bit vectors where the CPU has them; 1.2x on the K = 4
-#: batch). dynamax runs under plain jax.jit: the same options made it ~10 % slower.
+#: ours is compiled as the pipeline compiles its kernels, by contactjax.determinism.jit, whose
+#: options these are (no YNNPACK fusions, 512-bit vectors where the CPU has them; 1.2x on the
+#: K = 4 batch). dynamax runs under plain jax.jit: the same options made it ~10 % slower.
 OURS_OPTIONS = determinism.compiler_options() or None
-
-
-def ours_jit(fn):
-    """``jax.jit(fn)`` with :data:`OURS_OPTIONS`."""
-    return jax.jit(fn, compiler_options=OURS_OPTIONS)
 
 
 # --------------------------------------------------------------------------- models and data
@@ -168,16 +163,16 @@ def machine_info():
 
 def ours_structured_fns(m: int):
     """Ours for the duration-expanded chain: the structured decoder on the 4-state model."""
-    vit = ours_jit(lambda li, lt, le: hmm.viterbi_min_duration(li, lt, le, m, substates=True))
-    bvit = ours_jit(lambda li, lt, le: hmm.batched_viterbi_min_duration(li, lt, le, m, substates=True))
+    vit = determinism.jit(lambda li, lt, le: hmm.viterbi_min_duration(li, lt, le, m, substates=True))
+    bvit = determinism.jit(lambda li, lt, le: hmm.batched_viterbi_min_duration(li, lt, le, m, substates=True))
     return vit, bvit
 
 
 def ours_fns():
-    vit = ours_jit(hmm.viterbi)
-    bvit = ours_jit(hmm.batched_viterbi)
-    post = ours_jit(hmm.posteriors)
-    bpost = ours_jit(jax.vmap(hmm.posteriors, in_axes=(None, None, 0)))
+    vit = determinism.jit(hmm.viterbi)
+    bvit = determinism.jit(hmm.batched_viterbi)
+    post = determinism.jit(hmm.posteriors)
+    bpost = determinism.jit(jax.vmap(hmm.posteriors, in_axes=(None, None, 0)))
     return vit, bvit, post, bpost
 
 
@@ -190,8 +185,8 @@ def split_trials(fn, n_devices: int, n_shared: int = 0):
         raise SystemExit(f"--devices {n_devices}: JAX sees {len(jax.devices())} device(s)")
     mesh = Mesh(np.array(devs), ("trials",))
     spec = PartitionSpec("trials")
-    fn = ours_jit(jax.shard_map(fn, mesh=mesh, in_specs=(PartitionSpec(),) * n_shared + (spec,),
-                                out_specs=spec, check_vma=False))
+    fn = determinism.jit(jax.shard_map(fn, mesh=mesh, in_specs=(PartitionSpec(),) * n_shared + (spec,),
+                                       out_specs=spec, check_vma=False))
     return fn, lambda x: jax.device_put(x, NamedSharding(mesh, spec))
 
 
@@ -215,7 +210,7 @@ def read_floor(devices: int = 1):
         return jax.lax.fori_loop(1, le.shape[1], body, le[:, 0])
 
     if devices <= 1:
-        return ours_jit(f), jnp.asarray
+        return determinism.jit(f), jnp.asarray
     return split_trials(f, devices)
 
 
