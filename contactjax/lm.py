@@ -269,6 +269,37 @@ def levenberg_marquardt(
     return finish(out)
 
 
+def step_outcome(cost, cost_new, pred, finite, small_step, grad_new_max, lam, nu, ftol, gtol, eps):
+    """What one LM iteration decides about its trial step, elementwise (one problem, or every
+    lane of :mod:`contactjax.lmlanes` at once): Nielsen's gain-ratio test and damping update
+    and the stopping tests, written once for both.
+
+    ``cost`` and ``cost_new``: half the sum of squared residuals at the current point and the
+    trial point; ``pred``: the model's predicted decrease; ``finite``: whether the step and
+    ``cost_new`` are finite; ``small_step``: whether the step is below the ``xtol`` test;
+    ``grad_new_max``: the largest ``|J^T r|`` entry at the trial point; ``lam``, ``nu``: the
+    damping and its growth factor; ``eps``: the parameters' machine epsilon. **Returns:** ``(accept, lam, nu, converged, stalled)``, the
+    damping pair already updated for the next iteration (shrunk on acceptance, grown by ``nu``
+    otherwise).
+    """
+    actual = cost - cost_new
+    rho = jnp.where(pred > 0, actual / jnp.where(pred > 0, pred, 1.0), -1.0)
+    accept = finite & (rho > 1e-4)
+    lam_acc = lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+    small_dec = actual <= ftol * cost
+    small_grad = grad_new_max <= gtol
+    converged = accept & (small_step | small_dec | small_grad)
+    # a rejected step whose predicted decrease is below the cost's rounding
+    # error means we are at the minimum to working precision (MINPACK's test;
+    # |pred|: with an exact, indefinite Hessian a negative pred is a bad step)
+    lost_in_rounding = (~accept) & finite & (jnp.abs(pred) <= 64 * eps * cost)
+    converged = converged | lost_in_rounding
+    stalled = (~accept) & (~lost_in_rounding) & ((lam * nu > 1e16) | small_step)
+    lam = jnp.where(accept, lam_acc, lam * nu)
+    nu = jnp.where(accept, 2.0, nu * 2.0)
+    return accept, lam, nu, converged, stalled
+
+
 def _lm_parts(fn, args, xtol, ftol, gtol, lambda0, hessian, jac, free):
     """``(init(x0) -> state, body(state) -> state, finish(state) -> LMResult)`` of one problem.
 
@@ -333,31 +364,22 @@ def _lm_parts(fn, args, xtol, ftol, gtol, lambda0, hessian, jac, free):
         r_new = fn(x_new, args)
         cost_new = 0.5 * jnp.dot(r_new, r_new)
         pred = -(jnp.dot(g, dx) + 0.5 * dx @ a @ dx)
-        actual = cost - cost_new
         finite = jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(dx))
-        rho = jnp.where(pred > 0, actual / jnp.where(pred > 0, pred, 1.0), -1.0)
-        accept = finite & (rho > 1e-4)
         # derivatives at the trial point only: a rejected step keeps (a, g) of x
         a_new, g_new, scale_new = model(x_new, r_new, jac_iter(x_new, args))
-        lam_acc = lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         small_step = jnp.linalg.norm(dx) <= xtol * (xnorm(x) + xtol)
-        small_dec = actual <= ftol * cost
-        small_grad = jnp.max(jnp.abs(g_new)) <= gtol
-        converged = accept & (small_step | small_dec | small_grad)
-        # a rejected step whose predicted decrease is below the cost's rounding
-        # error means we are at the minimum to working precision (MINPACK's test;
-        # |pred|: with an exact, indefinite Hessian a negative pred is a bad step)
-        lost_in_rounding = (~accept) & finite & (jnp.abs(pred) <= 64 * jnp.finfo(x.dtype).eps * cost)
-        converged = converged | lost_in_rounding
-        stalled = (~accept) & (~lost_in_rounding) & ((lam * nu > 1e16) | small_step)
+        accept, lam_next, nu_next, converged, stalled = step_outcome(
+            cost, cost_new, pred, finite, small_step, jnp.max(jnp.abs(g_new)), lam, nu, ftol, gtol,
+            jnp.finfo(x.dtype).eps,
+        )
         return dict(
             x=jnp.where(accept, x_new, x),
             r=jnp.where(accept, r_new, r),
             a=jnp.where(accept, a_new, a),
             g=jnp.where(accept, g_new, g),
             cost=jnp.where(accept, cost_new, cost),
-            lam=jnp.where(accept, lam_acc, lam * nu),
-            nu=jnp.where(accept, 2.0, nu * 2.0),
+            lam=lam_next,
+            nu=nu_next,
             scale=jnp.where(accept, jnp.maximum(scale, scale_new), scale),
             it=state["it"] + 1,
             done=converged | stalled,

@@ -5,7 +5,8 @@
 products (~45 % of the face window fits). Here the same iteration
 (:func:`contactjax.lm.levenberg_marquardt` with its default tolerances, Gauss–Newton:
 Marquardt's scaling, Nielsen's damping update, the same stopping tests and status codes)
-runs on arrays with the problems laid out last: parameters ``(P, B)``, samples
+runs on arrays with the problems laid out last (the step's outcome by the same
+:func:`contactjax.lm.step_outcome`): parameters ``(P, B)``, samples
 ``(M, B)``. A model supplies its *normal equations*: from each sample's residual and
 Jacobian row, the distinct sums of ``[J, r]``'s products (``J^T J``, ``J^T r``, the cost)
 as one reduction over the samples (:func:`normal_equations`), with no Jacobian kept
@@ -23,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .lm import CONVERGED, FTOL, GTOL, LAMBDA0, MAX_ITERATIONS, STALLED, XTOL, solve_small
+from .lm import CONVERGED, FTOL, GTOL, LAMBDA0, MAX_ITERATIONS, STALLED, XTOL, solve_small, step_outcome
 
 #: lane counts that are a multiple of this run every lane in whole SIMD vectors; with other
 #: counts the compiled loops' remainder lanes can round differently (~1e-10 relative after an
@@ -116,23 +117,15 @@ def lm_run(state: dict, data, until: int, equations: Equations) -> dict:
         x_new = x + dx
         cost_new, a_new, g_new = equations(x_new, data)
         pred = -(jnp.sum(g * dx, axis=0) + 0.5 * jnp.sum(dx * jnp.sum(a * dx[None], axis=1), axis=0))
-        actual = cost - cost_new
         finite = jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(dx), axis=0)
-        rho = jnp.where(pred > 0, actual / jnp.where(pred > 0, pred, 1.0), -1.0)
-        accept = finite & (rho > 1e-4)
-        lam_acc = lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         norm = lambda y: jnp.sqrt(jnp.sum(y * y, axis=0))  # noqa: E731
         small_step = norm(dx) <= XTOL * (norm(x) + XTOL)
-        small_dec = actual <= FTOL * cost
-        small_grad = jnp.max(jnp.abs(g_new), axis=0) <= GTOL
-        converged = accept & (small_step | small_dec | small_grad)
-        lost_in_rounding = (~accept) & finite & (jnp.abs(pred) <= 64 * eps * cost)
-        converged = converged | lost_in_rounding
-        stalled = (~accept) & (~lost_in_rounding) & ((lam * nu > 1e16) | small_step)
+        accept, lam_next, nu_next, converged, stalled = step_outcome(
+            cost, cost_new, pred, finite, small_step, jnp.max(jnp.abs(g_new), axis=0), lam, nu, FTOL, GTOL, eps
+        )
         new = dict(
             x=jnp.where(accept, x_new, x), a=jnp.where(accept, a_new, a), g=jnp.where(accept, g_new, g),
-            cost=jnp.where(accept, cost_new, cost), lam=jnp.where(accept, lam_acc, lam * nu),
-            nu=jnp.where(accept, 2.0, nu * 2.0),
+            cost=jnp.where(accept, cost_new, cost), lam=lam_next, nu=nu_next,
             scale=jnp.where(accept, jnp.maximum(scale, jnp.stack([a_new[i, i] for i in range(P)])), scale),
             it=st["it"] + 1, done=converged | stalled,
             status=jnp.where(converged, CONVERGED, jnp.where(stalled, STALLED, MAX_ITERATIONS)),

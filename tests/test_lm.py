@@ -46,6 +46,7 @@ from contactjax.lm import (
     jacobi_singular_values,
     levenberg_marquardt,
     solve_small,
+    step_outcome,
 )
 
 import helpers as H
@@ -217,6 +218,56 @@ def test_max_iterations_status():
     assert int(res.status) == MAX_ITERATIONS
     assert int(res.iterations) == 3
     assert float(res.cost) < 0.5 * float(jnp.sum(rosenbrock(jnp.asarray(x0), None) ** 2))
+
+
+
+def _outcome(cost, cost_new, pred, finite=True, small_step=False, grad=1.0, lam=1e-3, nu=2.0):
+    out = step_outcome(*(jnp.asarray(v) for v in (cost, cost_new, pred, finite, small_step, grad, lam, nu)),
+                       1e-10, 1e-10, np.finfo(np.float64).eps)
+    return tuple(v.item() for v in out)
+
+
+def test_step_outcome_follows_nielsens_rules():
+    """`step_outcome` (the rules `levenberg_marquardt` and `lmlanes.lm_run` share), case by
+    case against Nielsen's update written out by hand: gain ratio rho = actual / predicted
+    decrease; accepted when rho > 1e-4, lam *= max(1/3, 1 - (2 rho - 1)^3) and nu = 2;
+    rejected: lam *= nu, nu *= 2."""
+    # a step that does what the model predicted (rho = 1): lam shrinks by 3
+    acc, lam, nu, conv, stall = _outcome(10.0, 9.0, 1.0)
+    assert (acc, conv, stall) == (True, False, False) and lam == pytest.approx(1e-3 / 3) and nu == 2.0
+    # rho = 0.5: the factor 1 - 0^3 = 1 keeps lam
+    acc, lam, nu, _, _ = _outcome(10.0, 9.5, 1.0, nu=8.0)
+    assert acc and lam == pytest.approx(1e-3) and nu == 2.0
+    # rho = 0.25: factor 1 - (-0.5)^3 = 1.125
+    acc, lam, _, _, _ = _outcome(10.0, 9.75, 1.0)
+    assert acc and lam == pytest.approx(1.125e-3)
+    # the cost went up: rejected, lam grows by nu and nu doubles
+    acc, lam, nu, conv, stall = _outcome(10.0, 11.0, 1.0, nu=4.0)
+    assert (acc, conv, stall) == (False, False, False) and lam == pytest.approx(4e-3) and nu == 8.0
+    # rho just above and below 1e-4
+    assert _outcome(10.0, 10.0 - 2e-4, 1.0)[0] and not _outcome(10.0, 10.0 - 5e-5, 1.0)[0]
+    # a non-finite trial point is never accepted, whatever its ratio
+    assert not _outcome(10.0, 9.0, 1.0, finite=False)[0]
+    # converged: an accepted step with a small relative decrease, a small step or a small gradient
+    assert _outcome(10.0, 10.0 - 1e-10, 1e-10)[3]  # actual <= ftol * cost
+    assert _outcome(10.0, 9.0, 1.0, small_step=True)[3]
+    assert _outcome(10.0, 9.0, 1.0, grad=1e-11)[3]
+    assert not _outcome(10.0, 9.0, 1.0, grad=1e-9)[3]
+    # a rejected step whose predicted decrease is below the cost's rounding: at the minimum
+    eps = np.finfo(np.float64).eps
+    acc, _, _, conv, stall = _outcome(10.0, 10.0, 32 * eps * 10.0)
+    assert (acc, conv, stall) == (False, True, False)
+    # rejected, not lost in rounding: stalled once lam * nu passes 1e16, or on a small step
+    assert _outcome(10.0, 11.0, 1.0, lam=1e15, nu=16.0)[4]
+    assert not _outcome(10.0, 11.0, 1.0, lam=1e15, nu=8.0)[4]
+    assert _outcome(10.0, 11.0, 1.0, small_step=True)[4]
+    # elementwise over lanes, as lmlanes runs it: each lane its own decision
+    out = step_outcome(jnp.array([10.0, 10.0]), jnp.array([9.0, 11.0]), jnp.array([1.0, 1.0]),
+                       jnp.array([True, True]), jnp.array([False, False]), jnp.array([1.0, 1.0]),
+                       jnp.array([1e-3, 1e-3]), jnp.array([2.0, 2.0]), 1e-10, 1e-10, eps)
+    np.testing.assert_array_equal(out[0], [True, False])
+    np.testing.assert_allclose(out[1], [1e-3 / 3, 2e-3])
+    np.testing.assert_array_equal(out[2], [2.0, 4.0])
 
 
 # ---------------------------------------------------------------------------
