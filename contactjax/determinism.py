@@ -87,6 +87,11 @@ class _Jit:
         self._nested = jax.jit(fn, **kwargs)
         functools.update_wrapper(self, fn)
 
+    @property
+    def max_vector_width(self) -> int | None:
+        """The cap (bits) on this kernel's SIMD width, or ``None``."""
+        return self._max_width
+
     def options(self) -> dict[str, str]:
         """This kernel's compiler options: :func:`compiler_options`, its vector width capped
         at ``max_vector_width``."""

@@ -184,7 +184,9 @@ class Lockstep:
                 r.done = True
         self._cond.notify_all()
 
-    def _program(self, fn: Callable, static: tuple):
+    def _program(self, fn: Callable, static: tuple, max_vector_width: int | None = None):
+        """The vmapped (and, over several devices, sharded) program of ``fn``'s group, compiled
+        with the options of the kernel's own ``jit``, its vector-width cap included."""
         key = (fn, static)
         prog = self._compiled.get(key)
         if prog is None:
@@ -196,7 +198,7 @@ class Lockstep:
                 # all-reduce per iteration, which deadlocked on 2 CPU host devices
                 spec = PartitionSpec("trials")
                 body = jax.shard_map(body, mesh=self.mesh, in_specs=spec, out_specs=spec, check_vma=False)
-            prog = determinism.jit(body)
+            prog = determinism.jit(body, max_vector_width=max_vector_width)
             self._compiled[key] = prog
         return prog
 
@@ -221,7 +223,8 @@ class Lockstep:
             stacked = [jax.device_put(x, sh) for x in stacked]
         else:
             stacked = [jax.device_put(x, self.devices[0]) for x in stacked]
-        out = self._program(reqs[0].fn, reqs[0].static)(*jax.tree_util.tree_unflatten(treedef, stacked))
+        cap = getattr(reqs[0].jitted, "max_vector_width", None)
+        out = self._program(reqs[0].fn, reqs[0].static, cap)(*jax.tree_util.tree_unflatten(treedef, stacked))
         out_leaves, out_def = jax.tree_util.tree_flatten(out)
         host = [np.asarray(x) for x in out_leaves]
         self.stats["groups"] += 1

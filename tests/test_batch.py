@@ -105,6 +105,41 @@ def test_lockstep_outside_a_batch_is_plain_jit():
     np.testing.assert_array_equal(np.asarray(x), np.asarray(x_ref))
 
 
+
+def _sum_sq(x):
+    return jnp.sum(x * x, axis=0)
+
+
+def test_lockstep_groups_keep_the_kernels_vector_width_cap(monkeypatch):
+    """A kernel's ``max_vector_width`` (``batchable``) also caps the vmapped program a
+    Lockstep group runs it in, not only its single-trial ``jit`` (stop 27's 'lockstep
+    programs do not get the width cap'). The width is set to 512 through the environment,
+    so the check runs on machines without AVX-512 too; the group is executed directly, in
+    this thread (no Lockstep worker threads)."""
+    from contactjax import determinism
+    from contactjax.lockstep import _Request
+
+    monkeypatch.setenv(determinism.VECTOR_ENV, "512")
+    determinism.compiler_options.cache_clear()
+    try:
+        if determinism.VECTOR_OPTION not in determinism.compiler_options():
+            pytest.skip("this jaxlib does not take the vector-width option")
+        capped = batchable(_sum_sq, max_vector_width=256)
+        free = batchable(lambda x: _sum_sq(x))
+        xs = [np.random.default_rng(i).normal(size=(21, 40)) for i in range(3)]
+        for kern, want in ((capped, "256"), (free, "512")):
+            ex = Lockstep()
+            reqs = [_Request(fn=kern.raw, jitted=kern.jitted, args=(x,), static=()) for x in xs]
+            out = ex._execute(reqs)
+            assert ex.stats == {"groups": 1, "lanes": 3, "padded_lanes": 1}
+            (prog,) = ex._compiled.values()
+            assert prog.options()[determinism.VECTOR_OPTION] == want
+            for x, o in zip(xs, out):
+                np.testing.assert_allclose(np.asarray(o), np.sum(x * x, axis=0), rtol=1e-13)
+    finally:
+        determinism.compiler_options.cache_clear()  # recomputed from the restored environment
+
+
 def test_kernel_timer_counts_calls_and_keeps_results():
     from contactjax.lockstep import _local, kernel_timer
 
