@@ -33,6 +33,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import os
 import platform
@@ -187,6 +188,16 @@ def time_cli(n_proc: int, folder: Path, out: Path) -> float:
     dt = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)}: exit {proc.returncode}: {proc.stderr[-1500:]}")
+    # what the command must leave: a result per trial and one summary in input order, every
+    # trial ok (the processes' own summaries merged and gone)
+    names = sorted(p.stem for p in folder.glob("*.npz"))
+    left = sorted(p.name for p in out.iterdir())
+    if left != sorted([f"{n}.json" for n in names] + ["summary.csv"]):
+        raise RuntimeError(f"{' '.join(cmd)}: {out} holds {left[:6]}..., not one result per trial and summary.csv")
+    with (out / "summary.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    if [r["name"] for r in rows] != names or any(r["status"] != "ok" for r in rows):
+        raise RuntimeError(f"{' '.join(cmd)}: {out / 'summary.csv'} does not list every trial once, ok, in input order")
     return dt
 
 

@@ -26,7 +26,10 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 _OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
 if _OWN_CACHE:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="contactjax-test-cache-")
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+    # every program, however quick to compile: a CLI subprocess or notebook kernel that
+    # analyses trials another process already did then compiles nothing (a warm two-trial
+    # `contactjax batch`: 49 s against 55 s with the 0.2 s default, most of it tracing)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # the CLI's own cache option stays off (JAX_COMPILATION_CACHE_DIR above takes precedence)
 os.environ.setdefault("CONTACTJAX_CACHE_DIR", "off")
 

@@ -440,6 +440,11 @@ def test_sigkill_then_resume_equals_uninterrupted_run(trial_dir, batch_run, tmp_
         _same_result(json.loads((out / f"{name}.json").read_text()), json.loads((ref / f"{src}.json").read_text()))
 
 
+# slow (2.5 min on a 2-core machine without AVX-512: each pinned process traces its bucket's
+# programs again). Also run by: python benchmarks/bench_batch.py --processes 2 --cli-too (the
+# worker path, every trial's result checked against one process's, then this command end to end)
+# and the slow test_bench_smoke.py::test_bench_batch_over_two_processes_gives_the_one_process_results
+@pytest.mark.slow
 def test_two_processes_give_the_one_process_results_and_one_summary(trial_dir, batch_run, tmp_path):
     """``contactjax batch --processes 2``: two pinned JAX processes (jax.distributed on this
     machine), each taking every second file, against the one-process run: the same result
