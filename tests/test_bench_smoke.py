@@ -117,9 +117,13 @@ def test_bench_batch_runs_the_batch_and_reports_its_rows(tmp_path, capsys):
 
     B = _load("bench_batch")
     out = tmp_path / "bb.json"
-    assert B.main(["--sizes", "2", "--baseline", "1", "--duration", "8", "--distinct", "1", "--out", str(out)]) == 0
+    # 14 s at 50 Hz: 700 samples, the length bucket (768) of test_cli's first trial, so the
+    # pipeline's programs are compiled once for both (through the run's disk cache), whichever
+    # test runs first
+    args = ["--sizes", "2", "--baseline", "1", "--duration", "14", "--rate", "50", "--distinct", "1"]
+    assert B.main(args + ["--out", str(out)]) == 0
     rep = json.loads(out.read_text())
-    assert rep["info"]["trial"] == "8 s at 25 Hz" and rep["info"]["devices"] == 1
+    assert rep["info"]["trial"] == "14 s at 50 Hz" and rep["info"]["devices"] == 1
     (row,) = rep["rows"]
     assert row["trials"] == 2 and "processes" not in row
     assert row["seconds"] > 0 and row["trials_per_s"] == pytest.approx(2 / row["seconds"])
