@@ -278,9 +278,9 @@ def step_outcome(cost, cost_new, pred, finite, small_step, grad_new_max, lam, nu
     trial point; ``pred``: the model's predicted decrease; ``finite``: whether the step and
     ``cost_new`` are finite; ``small_step``: whether the step is below the ``xtol`` test;
     ``grad_new_max``: the largest ``|J^T r|`` entry at the trial point; ``lam``, ``nu``: the
-    damping and its growth factor; ``eps``: the parameters' machine epsilon. **Returns:** ``(accept, lam, nu, converged, stalled)``, the
-    damping pair already updated for the next iteration (shrunk on acceptance, grown by ``nu``
-    otherwise).
+    damping and its growth factor; ``eps``: the parameters' machine epsilon.
+    **Returns:** ``(accept, lam, nu, converged, stalled)``, the damping pair already updated
+    for the next iteration (shrunk on acceptance, grown by ``nu`` otherwise).
     """
     actual = cost - cost_new
     rho = jnp.where(pred > 0, actual / jnp.where(pred > 0, pred, 1.0), -1.0)
