@@ -223,7 +223,7 @@ class Lockstep:
             stacked = [jax.device_put(x, sh) for x in stacked]
         else:
             stacked = [jax.device_put(x, self.devices[0]) for x in stacked]
-        cap = getattr(reqs[0].jitted, "max_vector_width", None)
+        cap = reqs[0].jitted.max_vector_width  # a batchable kernel's determinism.jit
         out = self._program(reqs[0].fn, reqs[0].static, cap)(*jax.tree_util.tree_unflatten(treedef, stacked))
         out_leaves, out_def = jax.tree_util.tree_flatten(out)
         host = [np.asarray(x) for x in out_leaves]
