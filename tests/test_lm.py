@@ -212,6 +212,33 @@ def test_exact_start_returns_immediately():
     np.testing.assert_allclose(res.x, [2.5, 1.3, 0.5], rtol=1e-12)
 
 
+def test_the_start_is_evaluated_by_the_loops_own_first_pass():
+    """The residuals and model at x0 come from the loop body's first pass (a zero step, taken,
+    not counted), not from a copy of the residual and Jacobian code before the loop: the
+    Jacobian is traced twice (loop body, solution), not three times, which is what makes the
+    compiled program a third smaller. With no iteration budget the result is the start, its
+    cost and residuals exactly those of x0; the first counted iteration is the first step."""
+    traced = []
+
+    def jac(x, a):
+        traced.append(1)
+        return jax.jacfwd(exp_residuals)(x, a)
+
+    rng = np.random.default_rng(5)
+    args = exp_data(rng)
+    x0 = jnp.asarray([1.0, 0.5, 0.0])
+    jax.make_jaxpr(lambda x: levenberg_marquardt(exp_residuals, x, args, jac=jac))(x0)
+    assert len(traced) == 2
+    r0 = np.asarray(exp_residuals(x0, args))
+    res = jax.jit(lambda x: levenberg_marquardt(exp_residuals, x, args, max_iter=0))(x0)
+    np.testing.assert_array_equal(np.asarray(res.x), np.asarray(x0))
+    np.testing.assert_allclose(np.asarray(res.residuals), r0, rtol=1e-14, atol=1e-15)
+    assert float(res.cost) == pytest.approx(0.5 * float(r0 @ r0), rel=1e-14)
+    assert int(res.iterations) == 0 and int(res.status) == CONVERGED
+    one = jax.jit(lambda x: levenberg_marquardt(exp_residuals, x, args, max_iter=1))(x0)
+    assert int(one.iterations) == 1 and float(one.cost) < float(res.cost)
+
+
 def test_max_iterations_status():
     x0 = np.array([-1.2, 1.0])
     res = _solver(rosenbrock, max_iter=3)(x0, None)
