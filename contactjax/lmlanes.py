@@ -87,14 +87,22 @@ Equations = Callable
 
 
 def lm_init(theta0, data, equations: Equations) -> dict:
-    """The LM state of every lane at ``theta0`` (P, B) (every entry lanes last)."""
-    cost0, a0, g0 = equations(theta0, data)
+    """The LM state of every lane starting at ``theta0`` (P, B) (every entry lanes last).
+
+    Nothing is evaluated here: :func:`lm_run`'s first pass evaluates every lane at
+    ``theta0`` with the loop's own code (a zero step, taken, not counted as an iteration), so
+    the normal equations appear in the compiled program once rather than also before the
+    loop (as :func:`contactjax.lm.levenberg_marquardt`). ``data``, ``equations``: as
+    :func:`lm_run`'s, unused here.
+    """
     P, B = theta0.shape
+    zero = jnp.zeros((B,), theta0.dtype)
     return dict(
-        x=theta0, a=a0, g=g0, cost=cost0,
+        x=theta0, a=jnp.zeros((P, P, B), theta0.dtype), g=jnp.zeros((P, B), theta0.dtype), cost=zero,
         lam=jnp.full(B, LAMBDA0, theta0.dtype), nu=jnp.full(B, 2.0, theta0.dtype),
-        scale=jnp.stack([a0[i, i] for i in range(P)]), it=jnp.zeros(B, jnp.asarray(0).dtype),
-        done=jnp.max(jnp.abs(g0), axis=0) <= GTOL, status=jnp.full(B, CONVERGED, jnp.asarray(CONVERGED).dtype),
+        scale=jnp.zeros((P, B), theta0.dtype), it=jnp.zeros(B, jnp.asarray(0).dtype),
+        done=jnp.zeros(B, bool), status=jnp.full(B, CONVERGED, jnp.asarray(CONVERGED).dtype),
+        first=jnp.ones(B, bool),
     )
 
 
@@ -108,27 +116,33 @@ def lm_run(state: dict, data, until: int, equations: Equations) -> dict:
     eps = jnp.finfo(state["x"].dtype).eps
 
     def active(st):
-        return (st["it"] < until) & (~st["done"])
+        return st["first"] | ((st["it"] < until) & (~st["done"]))
 
     def body(st):
         x, a, g, cost, lam, nu, scale = (st[k] for k in ("x", "a", "g", "cost", "lam", "nu", "scale"))
+        first = st["first"]  # the pass that evaluates theta0: a zero step, taken
         dscale = jnp.where(scale > 0, scale, 1.0)
-        dx = solve_small(a + eye * (lam * dscale)[None], -g)
-        x_new = x + dx
+        dx = jnp.where(first, 0.0, solve_small(a + eye * (lam * dscale)[None], -g))
+        x_new = jnp.where(first, x, x + dx)
         cost_new, a_new, g_new = equations(x_new, data)
         pred = -(jnp.sum(g * dx, axis=0) + 0.5 * jnp.sum(dx * jnp.sum(a * dx[None], axis=1), axis=0))
         finite = jnp.isfinite(cost_new) & jnp.all(jnp.isfinite(dx), axis=0)
         norm = lambda y: jnp.sqrt(jnp.sum(y * y, axis=0))  # noqa: E731
         small_step = norm(dx) <= XTOL * (norm(x) + XTOL)
+        grad_max = jnp.max(jnp.abs(g_new), axis=0)
         accept, lam_next, nu_next, converged, stalled = step_outcome(
-            cost, cost_new, pred, finite, small_step, jnp.max(jnp.abs(g_new), axis=0), lam, nu, FTOL, GTOL, eps
+            cost, cost_new, pred, finite, small_step, grad_max, lam, nu, FTOL, GTOL, eps
         )
+        accept = accept | first
+        diag_new = jnp.stack([a_new[i, i] for i in range(P)])
+        status = jnp.where(converged, CONVERGED, jnp.where(stalled, STALLED, MAX_ITERATIONS))
         new = dict(
             x=jnp.where(accept, x_new, x), a=jnp.where(accept, a_new, a), g=jnp.where(accept, g_new, g),
-            cost=jnp.where(accept, cost_new, cost), lam=lam_next, nu=nu_next,
-            scale=jnp.where(accept, jnp.maximum(scale, jnp.stack([a_new[i, i] for i in range(P)])), scale),
-            it=st["it"] + 1, done=converged | stalled,
-            status=jnp.where(converged, CONVERGED, jnp.where(stalled, STALLED, MAX_ITERATIONS)),
+            cost=jnp.where(accept, cost_new, cost), lam=jnp.where(first, lam, lam_next),
+            nu=jnp.where(first, nu, nu_next),
+            scale=jnp.where(first, diag_new, jnp.where(accept, jnp.maximum(scale, diag_new), scale)),
+            it=st["it"] + jnp.where(first, 0, 1), done=jnp.where(first, grad_max <= GTOL, converged | stalled),
+            status=jnp.where(first, CONVERGED, status), first=jnp.zeros_like(first),
         )
         go = active(st)
         return jax.tree_util.tree_map(lambda n_, o: jnp.where(go, n_, o), new, st)
