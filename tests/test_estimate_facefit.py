@@ -188,13 +188,14 @@ def test_odd_line_pad_against_enumeration():
 
 
 def test_newton_lane_padding_does_not_change_results(windows, fitted, monkeypatch):
-    """Without the cache-line pad (and with a longer one) every window's fit is the same to
-    rounding: the pad lanes are copies that are cropped, not mixed in. Its 8 windows x 8 starts
-    (64 lanes, 8 lines) are padded to 72 lanes by default."""
+    """Without the cache-line pad every window's fit is the same to rounding: the pad lanes are
+    copies that are cropped, not mixed in. Its 8 windows x 8 starts (64 lanes, 8 lines) are
+    padded to 72 lanes by default (a second, longer pad of 24 left the default run for CI
+    time: each pad is a new program, ~25 s of compiling)."""
     p, rot, mask, _, _ = windows
     args = (jnp.asarray(p), jnp.asarray(rot), jnp.asarray(mask))
     assert F._odd_line_pad(8 * F.STARTS, 8) == 8
-    for pad in (0, 24):
+    for pad in (0,):
         monkeypatch.setattr(F, "_odd_line_pad", lambda lanes, itemsize, pad=pad: pad)
         other = jax.jit(lambda *a: F.fit_face_batch(*a))(*args)  # a new function: traced again
         np.testing.assert_allclose(np.asarray(other["cost"]), np.asarray(fitted["cost"]), rtol=1e-10)

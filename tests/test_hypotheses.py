@@ -188,7 +188,10 @@ def _lm_problems(face_trial, H=37, seed=0):
     return jnp.asarray(x0), lane_args, ref
 
 
-@pytest.mark.parametrize("first,group", [(15, 16), (6, 5), (0, 37), (30, 16), (15, 64), (6, 8)])
+# a group of whole SIMD vectors, one that does not divide the lanes, a first phase of none and
+# one of the whole budget (groups of 8 and of more than the pending lanes left the default run
+# for CI time: a case is ~7 s of compiling; test_grow_lanes_equal_per_hypothesis_growth runs groups of 8)
+@pytest.mark.parametrize("first,group", [(15, 16), (6, 5), (0, 37), (30, 16)])
 def test_lm_lanes_equal_one_loop_over_all_lanes(face_trial, first, group):
     """All lanes for `first` iterations, then the unfinished ones `group` at a time: every
     lane's solution is the one a single loop over all lanes (facelm.face_lm_lanes) gives it,
