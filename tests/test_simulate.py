@@ -83,7 +83,7 @@ def circular_spread(angles):
 
 CONFIGS = [
     (seed, ["likely", "unexpected"][seed % 2], ["fixed", "moving"][(seed // 2) % 2], [25, 100, 1000][seed % 3])
-    for seed in range(20)
+    for seed in range(12)  # every (sequence, contact point, rate) combination once
 ]
 
 

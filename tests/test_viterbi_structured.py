@@ -153,7 +153,7 @@ def test_batched_viterbi_equals_one_by_one_across_block_boundaries(B, K):
     np.testing.assert_array_equal(np.asarray(lp), np.asarray(lp_ref))
 
 
-@pytest.mark.parametrize("K", [1, 2, 3, 5, 8, 9])
+@pytest.mark.parametrize("K", [1, 3, 8, 9])  # one state, an odd count, the 24-bit limit, the blocked path
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_batched_viterbi_packed_pointers_equal_vmap(K, dtype):
     """K <= 8 packs each step's K back-pointers into one word carried as a float: every
