@@ -307,8 +307,8 @@ def _lm_parts(fn, args, xtol, ftol, gtol, lambda0, hessian, jac, free):
     start(x0)))``. ``start`` evaluates nothing: the loop's first pass (``first``) evaluates
     the residuals and the model at ``x0`` with the body's own code (a zero step, accepted,
     not counted as an iteration), so the residual and Jacobian functions appear in the
-    compiled loop once rather than also before it. That is a third less XLA compile time
-    for a pooled joint fit (4.4 s to 2.9 s) and less than half the tracing and lowering.
+    compiled loop once rather than also before it: a pooled joint fit's program has 3,379
+    StableHLO lines instead of 5,748 and compiles in 3.5 s instead of 4.4 s.
     """
     if hessian not in ("gauss-newton", "exact"):
         raise ValueError(f"hessian must be 'gauss-newton' or 'exact', got {hessian!r}")
