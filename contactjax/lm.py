@@ -269,7 +269,7 @@ def levenberg_marquardt(
     return finish(out)
 
 
-def step_outcome(cost, cost_new, pred, finite, small_step, grad_new_max, lam, nu, ftol, gtol, eps):
+def step_outcome(cost, cost_new, pred, finite, small_step, grad_new_max, lam, nu, ftol, gtol, eps, first=False):
     """What one LM iteration decides about its trial step, elementwise (one problem, or every
     lane of :mod:`contactjax.lmlanes` at once): Nielsen's gain-ratio test and damping update
     and the stopping tests, written once for both.
@@ -278,7 +278,9 @@ def step_outcome(cost, cost_new, pred, finite, small_step, grad_new_max, lam, nu
     trial point; ``pred``: the model's predicted decrease; ``finite``: whether the step and
     ``cost_new`` are finite; ``small_step``: whether the step is below the ``xtol`` test;
     ``grad_new_max``: the largest ``|J^T r|`` entry at the trial point; ``lam``, ``nu``: the
-    damping and its growth factor; ``eps``: the parameters' machine epsilon.
+    damping and its growth factor; ``eps``: the parameters' machine epsilon; ``first``: the
+    loop's first pass, which evaluates the start (a zero step): always taken, the damping
+    kept, converged when the gradient there is already below ``gtol``, never stalled.
     **Returns:** ``(accept, lam, nu, converged, stalled)``, the damping pair already updated
     for the next iteration (shrunk on acceptance, grown by ``nu`` otherwise).
     """
@@ -295,9 +297,15 @@ def step_outcome(cost, cost_new, pred, finite, small_step, grad_new_max, lam, nu
     lost_in_rounding = (~accept) & finite & (jnp.abs(pred) <= 64 * eps * cost)
     converged = converged | lost_in_rounding
     stalled = (~accept) & (~lost_in_rounding) & ((lam * nu > 1e16) | small_step)
-    lam = jnp.where(accept, lam_acc, lam * nu)
-    nu = jnp.where(accept, 2.0, nu * 2.0)
-    return accept, lam, nu, converged, stalled
+    lam_next = jnp.where(accept, lam_acc, lam * nu)
+    nu_next = jnp.where(accept, 2.0, nu * 2.0)
+    return (
+        accept | first,
+        jnp.where(first, lam, lam_next),
+        jnp.where(first, nu, nu_next),
+        jnp.where(first, small_grad, converged),
+        stalled & ~jnp.asarray(first),
+    )
 
 
 def _lm_parts(fn, args, xtol, ftol, gtol, lambda0, hessian, jac, free):
@@ -378,9 +386,8 @@ def _lm_parts(fn, args, xtol, ftol, gtol, lambda0, hessian, jac, free):
         grad_max = jnp.max(jnp.abs(g_new))
         accept, lam_next, nu_next, converged, stalled = step_outcome(
             cost, cost_new, pred, finite, small_step, grad_max, lam, nu, ftol, gtol,
-            jnp.finfo(x.dtype).eps,
+            jnp.finfo(x.dtype).eps, first,
         )
-        accept = accept | first
         status = jnp.where(converged, CONVERGED, jnp.where(stalled, STALLED, MAX_ITERATIONS))
         return dict(
             x=jnp.where(accept, x_new, x),
@@ -388,11 +395,11 @@ def _lm_parts(fn, args, xtol, ftol, gtol, lambda0, hessian, jac, free):
             a=jnp.where(accept, a_new, a),
             g=jnp.where(accept, g_new, g),
             cost=jnp.where(accept, cost_new, cost),
-            lam=jnp.where(first, lam, lam_next),
-            nu=jnp.where(first, nu, nu_next),
+            lam=lam_next,
+            nu=nu_next,
             scale=jnp.where(first, scale_new, jnp.where(accept, jnp.maximum(scale, scale_new), scale)),
             it=state["it"] + jnp.where(first, 0, 1),
-            done=jnp.where(first, grad_max <= gtol, converged | stalled),
+            done=converged | stalled,
             status=jnp.where(first, CONVERGED, status),
             first=jnp.zeros_like(first),
         )

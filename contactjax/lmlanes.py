@@ -131,17 +131,15 @@ def lm_run(state: dict, data, until: int, equations: Equations) -> dict:
         small_step = norm(dx) <= XTOL * (norm(x) + XTOL)
         grad_max = jnp.max(jnp.abs(g_new), axis=0)
         accept, lam_next, nu_next, converged, stalled = step_outcome(
-            cost, cost_new, pred, finite, small_step, grad_max, lam, nu, FTOL, GTOL, eps
+            cost, cost_new, pred, finite, small_step, grad_max, lam, nu, FTOL, GTOL, eps, first
         )
-        accept = accept | first
         diag_new = jnp.stack([a_new[i, i] for i in range(P)])
         status = jnp.where(converged, CONVERGED, jnp.where(stalled, STALLED, MAX_ITERATIONS))
         new = dict(
             x=jnp.where(accept, x_new, x), a=jnp.where(accept, a_new, a), g=jnp.where(accept, g_new, g),
-            cost=jnp.where(accept, cost_new, cost), lam=jnp.where(first, lam, lam_next),
-            nu=jnp.where(first, nu, nu_next),
+            cost=jnp.where(accept, cost_new, cost), lam=lam_next, nu=nu_next,
             scale=jnp.where(first, diag_new, jnp.where(accept, jnp.maximum(scale, diag_new), scale)),
-            it=st["it"] + jnp.where(first, 0, 1), done=jnp.where(first, grad_max <= GTOL, converged | stalled),
+            it=st["it"] + jnp.where(first, 0, 1), done=converged | stalled,
             status=jnp.where(first, CONVERGED, status), first=jnp.zeros_like(first),
         )
         go = active(st)

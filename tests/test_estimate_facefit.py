@@ -195,12 +195,11 @@ def test_newton_lane_padding_does_not_change_results(windows, fitted, monkeypatc
     p, rot, mask, _, _ = windows
     args = (jnp.asarray(p), jnp.asarray(rot), jnp.asarray(mask))
     assert F._odd_line_pad(8 * F.STARTS, 8) == 8
-    for pad in (0,):
-        monkeypatch.setattr(F, "_odd_line_pad", lambda lanes, itemsize, pad=pad: pad)
-        other = jax.jit(lambda *a: F.fit_face_batch(*a))(*args)  # a new function: traced again
-        np.testing.assert_allclose(np.asarray(other["cost"]), np.asarray(fitted["cost"]), rtol=1e-10)
-        for key in ("d", "R", "L", "n"):
-            np.testing.assert_allclose(np.asarray(other[key]), np.asarray(fitted[key]), rtol=1e-6, atol=1e-12)
+    monkeypatch.setattr(F, "_odd_line_pad", lambda lanes, itemsize: 0)
+    other = jax.jit(lambda *a: F.fit_face_batch(*a))(*args)  # a new function: traced again
+    np.testing.assert_allclose(np.asarray(other["cost"]), np.asarray(fitted["cost"]), rtol=1e-10)
+    for key in ("d", "R", "L", "n"):
+        np.testing.assert_allclose(np.asarray(other[key]), np.asarray(fitted[key]), rtol=1e-6, atol=1e-12)
 
 
 def test_fit_face_windows_varpro_uses_the_batched_solver(windows, fitted):

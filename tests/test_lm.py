@@ -295,6 +295,12 @@ def test_step_outcome_follows_nielsens_rules():
     np.testing.assert_array_equal(out[0], [True, False])
     np.testing.assert_allclose(out[1], [1e-3 / 3, 2e-3])
     np.testing.assert_array_equal(out[2], [2.0, 4.0])
+    # the first pass (the start evaluated, a zero step from a zero state): taken whatever the
+    # ratio, the damping pair kept, converged only on the gradient, never stalled
+    for grad, want in ((1.0, False), (1e-11, True)):
+        out = step_outcome(*(jnp.asarray(v) for v in (0.0, 11.0, 0.0, True, True, grad, 1e15, 16.0)),
+                           1e-10, 1e-10, eps, jnp.asarray(True))
+        assert tuple(v.item() for v in out) == (True, 1e15, 16.0, want, False)
 
 
 # ---------------------------------------------------------------------------
