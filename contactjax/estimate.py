@@ -54,8 +54,13 @@ class Poses:
         return int(self.t.shape[0] if self.valid is None else self.valid.sum())
 
     @property
+    def dt(self) -> float:
+        """The analysis step (s): the median step between the valid samples."""
+        return float(np.median(np.diff(self.t[: self.n_valid])))
+
+    @property
     def rate(self) -> float:
-        return float(1.0 / np.median(np.diff(self.t[: self.n_valid])))
+        return 1.0 / self.dt
 
 
 def bucket_size(n: int, step: int = 256) -> int:
@@ -140,10 +145,27 @@ class Windows(eqx.Module):
     mask: Bool[Array, "W M"]
 
 
+#: a half-width within this many samples of a tie (k + 0.5) is rounded up (:func:`window_half`)
+HALF_TIE_SAMPLES = 0.01
+
+
+def window_half(window_s: float, dt: float) -> int:
+    """Samples on each side of a window's centre, for windows of ``window_s`` s at the analysis
+    step ``dt`` (s): ``0.5 window_s / dt`` rounded to the nearest integer, at least 2; a window
+    holds ``2 half + 1`` samples.
+
+    A value within :data:`HALF_TIE_SAMPLES` of a tie rounds up, so trials recorded at one
+    nominal rate get one window length whichever way their measured median step rounded:
+    0.5 s at 50 Hz is a tie (12.5), and ``round`` gave 27 or 25 samples from the last digits
+    of the step, so one length bucket compiled its window fits twice.
+    """
+    return max(2, int(np.floor(0.5 * window_s / dt + 0.5 + HALF_TIE_SAMPLES)))
+
+
 def make_windows(poses: Poses, window_s: float, step: int = 1) -> Windows:
-    """Windows of ``window_s`` seconds centred on every ``step``-th analysis sample
-    (samples ``0, step, 2 step, ...``; ``step=1``: every sample)."""
-    half = max(2, int(round(0.5 * window_s * poses.rate)))
+    """Windows of ``window_s`` seconds (:func:`window_half`) centred on every ``step``-th
+    analysis sample (samples ``0, step, 2 step, ...``; ``step=1``: every sample)."""
+    half = window_half(window_s, poses.dt)
     idx, mask = window_indices(poses.t.shape[0], half)
     if step != 1:
         idx, mask = idx[::step], mask[::step]

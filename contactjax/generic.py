@@ -35,7 +35,7 @@ import numpy as np
 
 from . import determinism, hmm, task
 from .blas import with_single_threaded_blas
-from .estimate import Poses, bucket_size, hold_nearest, make_windows, pad_poses, prepare_poses, window_step
+from .estimate import Poses, bucket_size, hold_nearest, make_windows, pad_poses, prepare_poses, window_half, window_step
 from .io import Trial
 from .lm import gram, levenberg_marquardt
 from .results import Result
@@ -478,7 +478,7 @@ def analyze_task(trial: Trial, spec: TaskSpec) -> Result:
     if N < 3:
         raise AnalysisError(f"{src}: only {N} analysis samples")
     dt = float(np.median(np.diff(poses0.t)))
-    half = max(2, int(round(0.5 * a.window_s / dt)))
+    half = window_half(a.window_s, dt)
     n_win = 2 * half + 1
     for s in spec.states:
         if s.model is not None:

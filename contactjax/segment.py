@@ -39,6 +39,7 @@ from .estimate import (
     prepare_poses,
     sliding_min,
     wall_circle_jacobian,
+    window_half,
     window_step,
 )
 from .geometry import dot3, normal_from_angles, safe_sqrt, tangent_basis
@@ -663,9 +664,9 @@ def properties_from_fit(theta, res, n0, scales_used_counts):
 
 def window_length(cfg: AnalysisConfig, dt: float) -> float:
     """The window length (s) `analyze` fits: ``cfg.window_s``, but never fewer than
-    ``MIN_WINDOW_SAMPLES`` samples at the analysis step ``dt`` (s): a five-parameter fit
-    needs them (0.5 s at 25 Hz is only 13)."""
-    return max(cfg.window_s, MIN_WINDOW_SAMPLES * dt)
+    ``MIN_WINDOW_SAMPLES`` samples at the analysis step ``dt`` (s), ``MIN_WINDOW_SAMPLES - 1``
+    steps: a five-parameter fit needs them (0.5 s at 25 Hz is only 13)."""
+    return max(cfg.window_s, (MIN_WINDOW_SAMPLES - 1) * dt)
 
 
 @with_single_threaded_blas
@@ -706,7 +707,7 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
     N = poses0.t.shape[0]
     dt = float(np.median(np.diff(poses0.t)))
     window_s = window_length(cfg, dt)
-    half = max(2, int(round(0.5 * window_s / dt)))
+    half = window_half(window_s, dt)
     # pad to a bucket so trials of similar length reuse the compiled programs
     poses = pad_poses(poses0, bucket_size(N))
     valid = poses.valid

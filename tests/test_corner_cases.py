@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 
 from contactjax import hmm, segment, task
-from contactjax.estimate import fit_face_windows, make_windows, pad_poses, prepare_poses
+from contactjax.estimate import HALF_TIE_SAMPLES, fit_face_windows, make_windows, pad_poses, prepare_poses, window_half
 from contactjax.io import make_trial
 from contactjax.segment import AnalysisConfig, analyze
 from contactjax.simulate import SimConfig, simulate_trial
@@ -109,6 +109,37 @@ def test_motion_with_still_stretches_without_nan():
     q[k0 : k0 + 50] = q[k0]
     trial = make_trial(tr.t, p, q, tr.state, name="stops")
     _assert_clean(analyze(trial), trial.n_samples)
+
+
+# --------------------------------------------------------------------------- window length at a tie
+
+
+def test_window_half_width_at_a_tie_does_not_depend_on_the_steps_last_digits():
+    """0.5 s at 50 Hz is 12.5 samples a side, a tie, which ``round`` settled by the last digits
+    of the measured median step (27 or 25 samples for trials of one rate, so one length bucket
+    compiled its window fits twice). Ties now go up whatever those digits; away from a tie the
+    half-width is the nearest integer; the shortest window (MIN_WINDOW_SAMPLES - 1 steps) holds
+    MIN_WINDOW_SAMPLES samples."""
+    cases = ((0.5, 0.02, 13), (0.5, 1 / 30, 8), (0.5, 0.01, 25), (0.3, 0.02, 8), (0.5, 0.04, 6))
+    for window_s, dt, want in cases:
+        for rel in (-1e-5, -1e-12, 0.0, 1e-12, 1e-5):
+            assert window_half(window_s, dt * (1 + rel)) == want, (window_s, dt, rel)
+    for x in np.linspace(2.0, 40.0, 3801):
+        if abs(x % 1.0 - 0.5) > 2 * HALF_TIE_SAMPLES:
+            assert window_half(2 * x * 0.02, 0.02) == round(x), x
+    assert window_half(0.01, 0.02) == 2  # at least two samples a side
+    for dt in (0.04 * (1 - 1e-12), 0.04, 0.04 * (1 + 1e-12), 0.1):
+        w = segment.window_length(AnalysisConfig(), dt)
+        assert 2 * window_half(w, dt) + 1 == segment.MIN_WINDOW_SAMPLES, dt
+    # two trials at 50 Hz whose time stamps differ in the last digits: one window length
+    n = 300
+    t = np.arange(n) / RATE
+    p = np.column_stack([np.linspace(0.4, 0.41, n), np.full(n, 0.1), np.full(n, 0.05)])
+    lengths = set()
+    for scale in (1 - 1e-13, 1.0, 1 + 1e-13):
+        poses = prepare_poses(make_trial(t * scale, p, np.tile(Q_DOWN, (n, 1))), 50.0)
+        lengths.add(make_windows(poses, 0.5).mask.shape[1])
+    assert lengths == {27}
 
 
 # --------------------------------------------------------------------------- perpendicular peg
