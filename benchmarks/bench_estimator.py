@@ -320,6 +320,9 @@ def quality(c, ref):
     only be rounding; a fit "reaches the minimum" when it is no worse than that.
     """
     c, ref = np.asarray(c), np.asarray(ref)
+    if c.size == 0:  # e.g. no window of the model's own state among the checked ones
+        nan = float("nan")
+        return dict(n=0, match=nan, worse=nan, better=nan, max_rel_excess=nan, median_rel_excess=nan)
     tol = np.maximum(REL_TOL * np.abs(ref), ABS_TOL)
     diff = c - ref
     ok = np.isfinite(c) & (diff <= tol)
@@ -328,12 +331,8 @@ def quality(c, ref):
         match=float(np.mean(ok)),
         worse=float(np.mean(~ok & ~(diff < 0))),
         better=float(np.mean(~ok & (diff < 0))),
-        max_rel_excess=float(np.nanmax(diff / np.maximum(np.abs(ref), 1e-300)))
-        if c.size
-        else float("nan"),
-        median_rel_excess=float(np.nanmedian(diff / np.maximum(np.abs(ref), 1e-300)))
-        if c.size
-        else float("nan"),
+        max_rel_excess=float(np.nanmax(diff / np.maximum(np.abs(ref), 1e-300))),
+        median_rel_excess=float(np.nanmedian(diff / np.maximum(np.abs(ref), 1e-300))),
     )
 
 
