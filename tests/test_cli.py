@@ -49,8 +49,8 @@ def _assert_contract(d: dict, n_samples: int):
 
 
 # one worker for this file and the tests that analyse trials of the same lengths (test_batch,
-# test_cli_readers, test_cli_tune, and one test each in test_kinematics, test_readers,
-# test_taskfile): conftest.py
+# test_cli_readers, test_cli_tune, and one test each in test_bench_smoke, test_kinematics,
+# test_readers, test_taskfile): conftest.py
 pytestmark = pytest.mark.xdist_group("cli_trials")
 
 
