@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from .estimate import window_half
+
 #: models that stand for "no contact": no penetration function, no parameters.
 NO_MODEL = ("none", "free")
 #: built-in model names usable as ``model = "builtin:<name>"``.
@@ -553,7 +555,7 @@ def parse_task(doc: dict, src: str = "<task>", base_dir: Path | None = None) -> 
     )
 
     # ---- window long enough for every model's window fit
-    n_win = int(round(settings.window_s * settings.max_rate)) + 1
+    n_win = 2 * window_half(settings.window_s, 1.0 / settings.max_rate) + 1  # the most: at max_rate
     for s in states:
         if s.model is None:
             continue

@@ -194,6 +194,24 @@ def test_bad_task_files_name_file_key_and_problem(tmp_path, what, mutate, key, p
     assert problem in msg, msg
 
 
+def test_window_check_counts_the_samples_a_window_holds(tmp_path):
+    """The loader's count of a window's samples is what the engines build at max_rate
+    (estimate.window_half, at least two a side): a 0.05 s window at 50 Hz holds 5 samples
+    (the rounded window_s * max_rate + 1 said 3), a 0.15 s one 9."""
+    from contactjax.estimate import make_windows, prepare_poses
+    from contactjax.io import make_trial
+
+    n = 40
+    trial = make_trial(np.arange(n) / 50.0, np.zeros((n, 3)), np.tile([1.0, 0, 0, 0], (n, 1)))
+    for window_s, want in ((0.05, 5), (0.15, 9)):
+        assert make_windows(prepare_poses(trial, 50.0), window_s).mask.shape[1] == want
+        doc = _doc()
+        doc["analysis"]["window_s"] = window_s
+        doc["analysis"]["max_rate"] = 50.0
+        with pytest.raises(TaskFileError, match=f"holds at most {want} samples at max_rate 50 Hz"):
+            load_task(_write(tmp_path, doc, f"w{want}.toml"))
+
+
 def test_rigid_preset_needs_every_likely_next(tmp_path):
     doc = _generic(_doc())
     doc["hmm"]["preset"] = "rigid"
