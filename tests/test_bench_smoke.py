@@ -110,8 +110,8 @@ def test_bench_results_io_writes_the_same_bytes_as_the_standard_library(tmp_path
 
 
 # on test_cli's worker (conftest.py), after test_batch's trials: the programs of their 768
-# bucket are then in the run's disk cache when this runs (6 s), not compiled again alongside
-# (~90 s, whenever this ran before them on another worker)
+# bucket are then in the run's disk cache when this runs (14-22 s), not compiled again
+# alongside (~90 s, whenever this ran before them on another worker)
 @pytest.mark.xdist_group("cli_trials")
 def test_bench_batch_runs_the_batch_and_reports_its_rows(tmp_path, capsys):
     """`benchmarks/bench_batch.py` on two short trials, one process: the warm-up, the plain
