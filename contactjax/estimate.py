@@ -31,6 +31,7 @@ from .lm import (
     lm_result,
     solve_small,
 )
+from .steps import nearest_steps
 
 
 @dataclass(frozen=True)
@@ -145,21 +146,17 @@ class Windows(eqx.Module):
     mask: Bool[Array, "W M"]
 
 
-#: a half-width within this many samples of a tie (k + 0.5) is rounded up (:func:`window_half`)
-HALF_TIE_SAMPLES = 0.01
-
-
 def window_half(window_s: float, dt: float) -> int:
     """Samples on each side of a window's centre, for windows of ``window_s`` s at the analysis
     step ``dt`` (s): ``0.5 window_s / dt`` rounded to the nearest integer, at least 2; a window
     holds ``2 half + 1`` samples.
 
-    A value within :data:`HALF_TIE_SAMPLES` of a tie rounds up, so trials recorded at one
-    nominal rate get one window length whichever way their measured median step rounded:
-    0.5 s at 50 Hz is a tie (12.5), and ``round`` gave 27 or 25 samples from the last digits
-    of the step, so one length bucket compiled its window fits twice.
+    Ties go up (:func:`steps.nearest_steps`), so trials recorded at one nominal rate get one
+    window length whichever way their measured median step rounded: 0.5 s at 50 Hz is a tie
+    (12.5), and ``round`` gave 27 or 25 samples from the last digits of the step, so one
+    length bucket compiled its window fits twice.
     """
-    return max(2, int(np.floor(0.5 * window_s / dt + 0.5 + HALF_TIE_SAMPLES)))
+    return max(2, nearest_steps(0.5 * window_s, dt))
 
 
 def make_windows(poses: Poses, window_s: float, step: int = 1) -> Windows:
@@ -176,8 +173,9 @@ def make_windows(poses: Poses, window_s: float, step: int = 1) -> Windows:
 
 def window_step(stride_s: float, dt: float) -> int:
     """Analysis samples between window centres for a stride of ``stride_s`` seconds at the
-    analysis step ``dt`` (s): ``round(stride_s / dt)``, at least 1; ``stride_s = 0``: 1."""
-    return max(1, int(round(stride_s / dt))) if stride_s > 0 else 1
+    analysis step ``dt`` (s): ``stride_s / dt`` rounded to the nearest integer, ties up
+    (:func:`steps.nearest_steps`), at least 1; ``stride_s = 0``: 1."""
+    return max(1, nearest_steps(stride_s, dt)) if stride_s > 0 else 1
 
 
 def nearest_window(n: int, step: int, n_windows: int) -> np.ndarray:

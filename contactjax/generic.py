@@ -39,6 +39,7 @@ from .estimate import Poses, bucket_size, hold_nearest, make_windows, pad_poses,
 from .io import Trial
 from .lm import gram, levenberg_marquardt
 from .results import Result
+from .steps import nearest_steps, steps_within
 from .segment import AnalysisError
 from .taskfile import TaskSpec
 
@@ -501,10 +502,10 @@ def analyze_task(trial: Trial, spec: TaskSpec) -> Result:
     names = spec.state_names
 
     # HMM matrices (minimum durations as sub-state chains are added per pass)
-    m_dur = max(1, int(round(a.min_duration / dt)))
+    m_dur = max(1, nearest_steps(a.min_duration, dt, ties_up=False))
     A_full = spec.transition_matrix(dt, np.maximum(spec.mean_duration - a.min_duration, dt))
     pi_full = spec.initial_probabilities()
-    erode = int(round(a.pool_margin_s / dt))
+    erode = steps_within(a.pool_margin_s, dt)
 
     passes: dict[str, np.ndarray] = {}
     diag: dict = {"analysis_t": poses.t[:N], "features": {}, "active_states": {}}

@@ -18,7 +18,7 @@ For a trial analysed at time step ``dt`` the off-diagonal transition
 probabilities scale linearly with ``dt / dt_ref`` (a rate model), the diagonal is
 one minus the row sum, and the leaving probability of a row is capped at
 :data:`MAX_LEAVE` (as :func:`contactjax.task.transition_matrix` caps it). Each
-state then becomes a chain of ``m = max(1, round(min_duration / dt))`` sub-states
+state then becomes a chain of ``m`` sub-states, ``min_duration / dt`` rounded with ties down
 (:func:`contactjax.task.expand_min_duration`, here in ``jax.numpy`` so it is
 differentiable). :func:`default_hmm` reproduces the hand-set HMM the pipeline
 decodes with today.
@@ -38,6 +38,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from . import determinism, hmm, task
 from .io import read_json, write_json_atomic
+from .steps import nearest_steps
 
 __all__ = [
     "TaskHMM",
@@ -140,8 +141,10 @@ class TaskHMM(eqx.Module):
         return np.asarray(self.allowed, bool)
 
     def chain_length(self, dt: float) -> int:
-        """Sub-states per state at time step ``dt`` (s): ``max(1, round(min_duration / dt))``."""
-        return max(1, int(round(self.min_duration / float(dt))))
+        """Sub-states per state at time step ``dt`` (s): ``min_duration / dt`` rounded to the
+        nearest integer, ties down (:func:`steps.nearest_steps`; 12 for 0.25 s at 50 Hz, as
+        the pipeline's chain), at least 1."""
+        return max(1, nearest_steps(self.min_duration, float(dt), ties_up=False))
 
     # ------------------------------------------------------------------ probabilities
 

@@ -48,6 +48,7 @@ from .io import Trial, check_trial
 from .lm import levenberg_marquardt
 from .lockstep import batchable
 from .results import Result
+from .steps import nearest_steps, steps_within
 
 
 @dataclass(frozen=True)
@@ -61,13 +62,15 @@ class AnalysisConfig:
     - `preset`: transition preset for passes >= 2, ``"flexible"`` (HMM-2f) or ``"rigid"`` (HMM-2r).
     - `mean_duration`: expected time (s) spent in one contact state.
     - `min_duration`: shortest time (s) a state can last in passes >= 2 (each state
-      becomes a chain of sub-states), so no segment is a one-sample detour.
+      becomes a chain of ``min_duration / dt`` sub-states, rounded to the nearest integer
+      with ties down: 12 for 0.25 s at 50 Hz), so no segment is a one-sample detour.
     - `max_passes`: passes in all (>= 2); iteration stops early when the segmentation is unchanged.
     - `rh_ratio`: prior peg/hole radius ratio used before the hole is estimated.
-    - `pool_margin_s`: samples this close (s) to a segment's ends are left out of the pooled fits.
+    - `pool_margin_s`: samples this close (s) to a segment's ends are left out of the pooled
+      fits (``floor(pool_margin_s / dt)`` samples at each end).
     - `lm_iterations`: Levenberg–Marquardt budget of one window fit.
     - `stride_s`: time (s) between the centres of neighbouring windows of the moving-window
-      fits, as ``round(stride_s / dt)`` analysis samples (0: a window centred on every
+      fits, as ``stride_s / dt`` analysis samples rounded with ties up (0: a window centred on every
       sample). With a stride of k > 1 samples only every k-th sample's window is fitted,
       at about 1/k of the window fits' cost, and each sample takes its nearest window's
       fit (the per-sample window diagnostics come in runs of about k equal values), as
@@ -203,7 +206,7 @@ def _log_emissions(obs, obs_mask, means, log_scales, cols):
 
 def _hmm_matrices(preset: str, dt: float, cfg: AnalysisConfig):
     """Log initial/transition matrices of the 4-state task, expanded for the minimum duration."""
-    m = max(1, int(round(cfg.min_duration / dt)))
+    m = max(1, nearest_steps(cfg.min_duration, dt, ties_up=False))
     A = task.transition_matrix(preset, dt, max(cfg.mean_duration - cfg.min_duration, dt))
     pi = task.initial_probabilities(preset)
     pe, Ae, state_of = task.expand_min_duration(pi, A, m)
@@ -806,7 +809,7 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
     theta = np.concatenate([[0.0, 0.0, float(geom.d), R, float(geom.L)], _initial_hole(poses, geom, inhole, cfg)])
     converged = False
     g3 = np.zeros(Np)
-    erode = int(round(cfg.pool_margin_s / dt))
+    erode = steps_within(cfg.pool_margin_s, dt)
     last_fit = None
     for k in range(3, cfg.max_passes + 2):
         # from pass 4 on, theta is the previous pass's joint fit: its own peg length is the

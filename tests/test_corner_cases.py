@@ -28,10 +28,12 @@ import numpy as np
 import pytest
 
 from contactjax import hmm, segment, task
-from contactjax.estimate import HALF_TIE_SAMPLES, fit_face_windows, make_windows, pad_poses, prepare_poses, window_half
+from contactjax.estimate import fit_face_windows, make_windows, pad_poses, prepare_poses, window_half
+from contactjax.hmm_model import default_hmm
 from contactjax.io import make_trial
 from contactjax.segment import AnalysisConfig, analyze
 from contactjax.simulate import SimConfig, simulate_trial
+from contactjax.steps import TIE_STEPS, nearest_steps, steps_within
 
 RATE = 50.0
 #: 180 deg about x: tool z axis = -world z, the peg points straight down
@@ -125,7 +127,7 @@ def test_window_half_width_at_a_tie_does_not_depend_on_the_steps_last_digits():
         for rel in (-1e-5, -1e-12, 0.0, 1e-12, 1e-5):
             assert window_half(window_s, dt * (1 + rel)) == want, (window_s, dt, rel)
     for x in np.linspace(2.0, 40.0, 3801):
-        if abs(x % 1.0 - 0.5) > 2 * HALF_TIE_SAMPLES:
+        if abs(x % 1.0 - 0.5) > 2 * TIE_STEPS:
             assert window_half(2 * x * 0.02, 0.02) == round(x), x
     assert window_half(0.01, 0.02) == 2  # at least two samples a side
     for dt in (0.04 * (1 - 1e-12), 0.04, 0.04 * (1 + 1e-12), 0.1):
@@ -140,6 +142,61 @@ def test_window_half_width_at_a_tie_does_not_depend_on_the_steps_last_digits():
         poses = prepare_poses(make_trial(t * scale, p, np.tile(Q_DOWN, (n, 1))), 50.0)
         lengths.add(make_windows(poses, 0.5).mask.shape[1])
     assert lengths == {27}
+
+
+def test_counts_of_steps_at_a_tie_do_not_depend_on_the_steps_last_digits():
+    """The other durations given in seconds: 0.25 s of minimum duration at 50 Hz is 12.5 steps
+    and 0.1 s of pooling margin at 25 Hz is 2.5, ties that ``round`` settled by the last digits
+    of the measured step (12 or 13 sub-states a state for trials of one rate, so a bucket
+    compiled its Viterbi decoder again). The minimum duration's ties go down (the 48-state
+    chain of 4 x 12 at 50 Hz that README describes), a margin counts the whole steps within
+    it; away from ties and integers both are Python's round and floor."""
+    for x in np.linspace(0.3, 30.0, 2971):
+        frac = x % 1.0
+        if abs(frac - 0.5) > 2 * TIE_STEPS:
+            assert nearest_steps(x * 0.02, 0.02) == nearest_steps(x * 0.02, 0.02, ties_up=False) == round(x), x
+        if min(frac, 1.0 - frac) > 2 * TIE_STEPS:
+            assert steps_within(x * 0.02, 0.02) == math.floor(x), x
+    cfg = AnalysisConfig()
+    model = default_hmm()
+    for rel in (-1e-9, -1e-12, 0.0, 1e-12, 1e-9):
+        for dt, chain, margin in ((0.02, 12, 5), (0.04, 6, 2), (0.01, 25, 10)):
+            step = dt * (1 + rel)
+            assert nearest_steps(2.5 * step / (1 + rel), step) == 3  # ties up
+            assert nearest_steps(2.5 * step / (1 + rel), step, ties_up=False) == 2
+            *_, state_of = segment._hmm_matrices("flexible", step, cfg)
+            assert len(state_of) == 4 * chain, (dt, rel)
+            assert model.chain_length(step) == chain, (dt, rel)
+            assert steps_within(cfg.pool_margin_s, step) == margin, (dt, rel)
+
+
+def test_a_new_trial_in_a_compiled_bucket_compiles_nothing():
+    """Issue 3's promise for a length bucket: once one trial of it is analysed, another of a
+    different length at the same nominal rate (time stamps 1e-9 apart in the step, which took
+    ``round`` to the other side of the 12.5-step window half-width and minimum duration)
+    traces and lowers no program again: JAX's own lowering events are counted."""
+    tr = _sim([1, 2, 3, 4, 1], seed=4)
+    n = tr.t.shape[0]
+    assert 640 <= n <= 768, n
+    cut = n - 60
+    t = np.arange(n) / RATE
+    a = make_trial(t * (1 + 1e-9), tr.position, tr.quaternion, tr.state, name="bucket_a")
+    b = make_trial(t[:cut] * (1 - 1e-9), tr.position[:cut], tr.quaternion[:cut], tr.state[:cut], name="bucket_b")
+    res_a = analyze(a)
+    lowered = []
+
+    def listen(event, seconds, **kw):
+        if event == "/jax/core/compile/jaxpr_to_mlir_module_duration":
+            lowered.append(kw.get("fun_name", "?"))
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        res_b = analyze(b)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert lowered == [], lowered
+    # the same analysis, not just the same programs
+    assert np.mean(res_b.states == res_a.states[:cut]) > 0.95
 
 
 # --------------------------------------------------------------------------- perpendicular peg
