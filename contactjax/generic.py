@@ -39,8 +39,8 @@ from .estimate import Poses, bucket_size, hold_nearest, make_windows, pad_poses,
 from .io import Trial
 from .lm import gram, levenberg_marquardt
 from .results import Result
-from .steps import nearest_steps, steps_within
 from .segment import AnalysisError
+from .steps import nearest_steps, steps_within
 from .taskfile import TaskSpec
 
 _DEBUG = bool(os.environ.get("CONTACTJAX_DEBUG"))

@@ -191,6 +191,9 @@ def test_a_new_trial_in_a_compiled_bucket_compiles_nothing():
 
     jax.monitoring.register_event_duration_secs_listener(listen)
     try:
+        jax.jit(lambda x: 3.0 * x + 1.0)(jnp.ones(7))  # a program never seen: the event is heard
+        assert lowered, "no lowering event heard: JAX's event name has changed"
+        lowered.clear()
         res_b = analyze(b)
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
