@@ -478,7 +478,7 @@ def analyze_task(trial: Trial, spec: TaskSpec) -> Result:
     N = poses0.t.shape[0]
     if N < 3:
         raise AnalysisError(f"{src}: only {N} analysis samples")
-    dt = float(np.median(np.diff(poses0.t)))
+    dt = poses0.dt
     half = window_half(a.window_s, dt)
     n_win = 2 * half + 1
     for s in spec.states:

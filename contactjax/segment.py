@@ -708,7 +708,7 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
     t0 = time.perf_counter()
     poses0 = prepare_poses(trial, cfg.max_rate)
     N = poses0.t.shape[0]
-    dt = float(np.median(np.diff(poses0.t)))
+    dt = poses0.dt
     window_s = window_length(cfg, dt)
     half = window_half(window_s, dt)
     # pad to a bucket so trials of similar length reuse the compiled programs
