@@ -27,7 +27,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from . import metrics
-from .estimate import bucket_size
+from .estimate import analysis_block, bucket_size
 from .io import Trial, TrialError, _atomic_write, load_trial, read_json, write_json_atomic
 from .blas import with_single_threaded_blas
 from .lockstep import Lockstep
@@ -91,8 +91,7 @@ def result_path(out_dir: Path, trial_path: Path) -> Path:
 
 def analysis_length(trial: Trial, max_rate: float) -> int:
     """Samples the pipeline analyses (after block-averaging to ``max_rate``), as in ``prepare_poses``."""
-    rate = 1.0 / float(np.median(np.diff(trial.t)))
-    block = max(1, int(np.floor(rate / max_rate + 1e-9)))
+    block = analysis_block(trial.t, max_rate)
     return int(math.ceil(trial.t.shape[0] / block))
 
 

@@ -31,7 +31,7 @@ from .lm import (
     lm_result,
     solve_small,
 )
-from .steps import nearest_steps
+from .steps import nearest_steps, steps_within
 
 
 @dataclass(frozen=True)
@@ -105,16 +105,37 @@ def _quat_to_rotmat_np(q: np.ndarray) -> np.ndarray:
     return r.reshape(q.shape[:-1] + (3, 3))
 
 
+def analysis_block(t: Float[np.ndarray, " T"], max_rate: float = 50.0) -> int:
+    """Recorded samples averaged into one analysis sample for a recording with time stamps
+    ``t`` (s) and the analysis rate cap ``max_rate`` (Hz): the whole recorded steps (the
+    median of ``diff(t)``) within one step of ``1 / max_rate`` s, at least 1
+    (:func:`steps.steps_within`).
+
+    So a recording at or below ``max_rate`` is kept as it is (block 1), one at 100 Hz or 1 kHz
+    is averaged in blocks of 2 or 20 (50 Hz), and one between ``max_rate`` and ``2 max_rate``
+    (50.6 Hz, 75 Hz) is kept at its own rate: the analysis rate lies in ``[max_rate,
+    2 max_rate)`` for recordings faster than ``max_rate``. A ratio within
+    :data:`steps.TIE_STEPS` below a whole number counts as that number, so recordings at
+    one nominal rate get one block whichever way their median step rounded: a 100 Hz clock
+    running 0.1 ppm slow (median step 10,000,001 ns) is averaged to 50 Hz like any other
+    100 Hz recording instead of being analysed at 100 Hz.
+
+    **Returns:** the block length (samples), an int >= 1.
+    """
+    dt = float(np.median(np.diff(np.asarray(t, float))))
+    return max(1, steps_within(1.0 / max_rate, dt))
+
+
 def prepare_poses(trial: Trial, max_rate: float = 50.0) -> Poses:
-    """Block-average a trial down to at most ``max_rate`` Hz (noise falls as 1/sqrt(block)).
+    """Block-average a trial in blocks of :func:`analysis_block` samples (noise falls as
+    1/sqrt(block)).
 
     Trials at or below ``max_rate`` are kept as they are, so 25 Hz and 1 kHz
     data give windows with comparable sample counts. The last partial block is
     averaged over what it has, never dropped.
     """
     t = np.asarray(trial.t, float)
-    rate = 1.0 / np.median(np.diff(t))
-    block = max(1, int(np.floor(rate / max_rate + 1e-9)))
+    block = analysis_block(t, max_rate)
     T = t.shape[0]
     nb = int(np.ceil(T / block))
     pad = nb * block - T

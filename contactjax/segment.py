@@ -56,7 +56,9 @@ class AnalysisConfig:
     """Settings of :func:`analyze` (SI units).
 
     - `window_s`: window length (s) of the moving-window fits.
-    - `max_rate`: data above this rate (Hz) is block-averaged down to it.
+    - `max_rate`: data above this rate (Hz) is averaged in blocks of the whole number of
+      samples within ``1 / max_rate`` s (:func:`contactjax.estimate.analysis_block`): at
+      ``2 max_rate`` and above down to between ``max_rate`` and ``2 max_rate``.
     - `cond_max`: windows whose column-normalised Jacobian condition number
       exceeds this are missing observations.
     - `preset`: transition preset for passes >= 2, ``"flexible"`` (HMM-2f) or ``"rigid"`` (HMM-2r).

@@ -170,6 +170,34 @@ def test_counts_of_steps_at_a_tie_do_not_depend_on_the_steps_last_digits():
             assert steps_within(cfg.pool_margin_s, step) == margin, (dt, rel)
 
 
+def test_the_analysis_block_of_a_nominal_rate_does_not_depend_on_the_clocks_last_digits():
+    """Block-averaging took ``floor(rate / max_rate + 1e-9)``, so a 100 Hz recording whose median
+    step came out a hair over 0.01 s (time stamps in whole nanoseconds, 10,000,001 ns apart: a
+    clock 0.1 ppm slow) was analysed at 100 Hz, and one a hair under at 50 Hz. Now every
+    recording of a nominal rate gets that rate's block (written out by hand below) for clock
+    offsets up to 100 ppm either way; away from the tolerance the block is Python's floor of the
+    exact ratio; and the batch's bucket length is the number of poses ``prepare_poses`` makes."""
+    from contactjax.batch import analysis_length
+    from contactjax.estimate import analysis_block
+
+    n = 1001
+    for rate, block in ((10.0, 1), (25.0, 1), (50.0, 1), (75.0, 1), (100.0, 2), (150.0, 3), (200.0, 4),
+                        (500.0, 10), (1000.0, 20)):
+        step_ns = round(1e9 / rate)
+        stamps = [np.arange(n) * (step_ns + d) * 1e-9 for d in (-1, 0, 1)]  # whole nanoseconds
+        stamps += [np.arange(n) / rate * (1 + rel) for rel in (-1e-4, -1e-7, 1e-7, 1e-4)]
+        stamps += [1.766e9 + np.arange(n) / rate]  # epoch seconds: steps rounded to 2.4e-7 s
+        for t in stamps:
+            assert analysis_block(t, 50.0) == block, (rate, np.median(np.diff(t)))
+            tr = make_trial(t, np.zeros((n, 3)), np.tile(Q_DOWN, (n, 1)))
+            poses = prepare_poses(tr, 50.0)
+            assert poses.block == block and poses.t.shape[0] == -(-n // block) == analysis_length(tr, 50.0)
+    for rate in np.linspace(12.0, 480.0, 1171):
+        ratio = rate / 50.0
+        if min(ratio % 1.0, 1.0 - ratio % 1.0) > 2 * TIE_STEPS:
+            assert analysis_block(np.arange(50) / rate, 50.0) == max(1, math.floor(ratio)), rate
+
+
 def test_a_new_trial_in_a_compiled_bucket_compiles_nothing():
     """Issue 3's promise for a length bucket: once one trial of it is analysed, another of a
     different length at the same nominal rate (time stamps 1e-9 apart in the step, which took
