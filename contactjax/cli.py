@@ -454,15 +454,19 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="simulate trials, analyse them, print accuracy against truth, write a figure")
     d.add_argument("--out", default="contactjax-demo", help="output folder (figure, results)")
     d.add_argument("--n", type=int, default=4, help="number of simulated trials")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--noise", default="medium", choices=["low", "medium", "high"])
+    d.add_argument("--seed", type=int, default=0, help="random seed of the simulated trials")
+    d.add_argument("--noise", default="medium", choices=["low", "medium", "high"],
+                   help="pose noise of the simulated trials, std of position / rotation: low 0.02 mm / 0.02 deg, "
+                   "medium 0.05 mm / 0.05 deg, high 0.2 mm / 0.2 deg")
     d.set_defaults(func=cmd_demo)
 
     s = sub.add_parser("simulate", help="write synthetic trials with ground truth")
     s.add_argument("--out", required=True, help="output folder")
-    s.add_argument("--n", type=int, default=20)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--noise", default="medium", choices=["low", "medium", "high"])
+    s.add_argument("--n", type=int, default=20, help="number of trials")
+    s.add_argument("--seed", type=int, default=0, help="random seed (the same seed writes the same trials)")
+    s.add_argument("--noise", default="medium", choices=["low", "medium", "high"],
+                   help="pose noise of the simulated trials, std of position / rotation: low 0.02 mm / 0.02 deg, "
+                   "medium 0.05 mm / 0.05 deg, high 0.2 mm / 0.2 deg")
     s.add_argument("--rate", type=float, default=None, help="sampling rate (Hz); random 25..1000 if omitted")
     s.set_defaults(func=cmd_simulate)
 
@@ -472,7 +476,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="trial files (.npz, .csv, .bag, .db3, .mcap), ROS 2 bag folders, folders of .npz, or globs",
     )
     a.add_argument("--out", required=True, help="output folder for result JSON files")
-    a.add_argument("--preset", default="flexible", choices=["flexible", "rigid"])
+    a.add_argument("--preset", default="flexible", choices=["flexible", "rigid"],
+                   help="transition preset of the final passes: HMM-2f (flexible) or HMM-2r (rigid)")
     a.add_argument("--window", type=float, default=0.5, help="window length (s)")
     a.add_argument("--stride", type=float, default=0.0,
                    help=_STRIDE_HELP)
@@ -497,7 +502,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("trials", nargs="+", help="trial files, folders of .npz files, or globs")
     b.add_argument("--out", required=True, help="output folder for result JSON files and summary.csv")
-    b.add_argument("--preset", default="flexible", choices=["flexible", "rigid"])
+    b.add_argument("--preset", default="flexible", choices=["flexible", "rigid"],
+                   help="transition preset of the final passes: HMM-2f (flexible) or HMM-2r (rigid)")
     b.add_argument("--window", type=float, default=0.5, help="window length (s)")
     b.add_argument("--stride", type=float, default=0.0,
                    help=_STRIDE_HELP)
@@ -528,7 +534,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("trials", nargs="+", help="trial files, folders of .npz files, or globs ('state' labels used by the supervised objectives)")
     t.add_argument("--out", required=True, help="output HMM file (.json); <stem>.convergence.png is written beside it")
-    t.add_argument("--objective", default="marginal", choices=["marginal", "conditional", "semi", "em"])
+    t.add_argument("--objective", default="marginal", choices=["marginal", "conditional", "semi", "em"],
+                   help="marginal: likelihood of the features (no labels); conditional: of the labels given them; semi: both; em: Baum-Welch (contactjax.tune)")
     t.add_argument("--epochs", type=int, default=100, help="adam steps over all trials (EM: iterations)")
     t.add_argument("--lr", type=float, default=0.05, help="adam learning rate")
     t.add_argument("--preset", default="flexible", choices=["flexible", "rigid"], help="transition preset of the analysis and of the start")

@@ -218,3 +218,20 @@ def test_demo(tmp_path):
     json.loads((out / "summary.json").read_text())
     fig = out / "fig_segmentation.png"
     assert fig.exists() and fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_every_option_of_every_command_says_what_it_is():
+    """``contactjax CMD --help`` lists each option with a line of help: an option added without
+    one (as ``simulate --n``/``--seed`` and the ``--preset`` and ``--noise`` choices were) fails."""
+    import argparse
+
+    parser = cli.build_parser()
+    (sub,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    assert set(sub.choices) >= {"demo", "simulate", "analyze", "convert", "batch", "tune", "plot"}
+    missing = [
+        f"{name} {'/'.join(a.option_strings) or a.dest}"
+        for name, p in sub.choices.items()
+        for a in p._actions
+        if not isinstance(a, argparse._HelpAction) and not (a.help or "").strip()
+    ]
+    assert missing == []
