@@ -34,15 +34,17 @@ def _progress(iterable, total, desc):
         return iterable
 
 
-def _error(msg) -> None:
-    """One line on stderr (newlines folded), on its own line even under a progress bar."""
+def _error(msg, file=None) -> None:
+    """One line on stderr (newlines folded; ``file``: another stream), on its own line even
+    under a progress bar."""
     line = " ".join(str(msg).split())
+    file = sys.stderr if file is None else file
     try:
         from tqdm import tqdm
 
-        tqdm.write(line, file=sys.stderr)
+        tqdm.write(line, file=file)
     except ImportError:  # pragma: no cover - tqdm is a dependency
-        print(line, file=sys.stderr)
+        print(line, file=file)
 
 
 def cmd_simulate(args) -> int:
@@ -146,7 +148,7 @@ def cmd_analyze(args) -> int:
         msg = f"{path.name}: states {''.join(str(s) for s, *_ in _runs(res.states))}"
         if trial.state is not None:
             msg += f", frame accuracy {100 * frame_accuracy(trial.state, res.states):.1f}%"
-        print(msg)
+        _error(msg, file=sys.stdout)  # on its own line, not after the progress bar's
     if failures:
         if len(paths) > 1:
             _error(f"{failures} of {len(paths)} trials failed")

@@ -223,7 +223,9 @@ def read_csv(
 
     def missing(col: str, what: str) -> ReaderError:
         return ReaderError(
-            f"{src}: column '{col}': missing ({what}; columns present: {', '.join(header)})"
+            f"{src}: column '{col}': missing ({what}; columns present: {', '.join(header)}). "
+            "Other names map with --columns on the command line (columns= in read_csv), e.g. "
+            "--columns t=time,position=px,py,pz"
         )
 
     pose_cols = [names[k] for k in _POSE]
