@@ -34,11 +34,14 @@ def _progress(iterable, total, desc):
         return iterable
 
 
-def _error(msg, file=None) -> None:
-    """One line on stderr (newlines folded; ``file``: another stream), on its own line even
-    under a progress bar."""
+def _error(msg) -> None:
+    """One line on stderr (newlines folded), on its own line even under a progress bar."""
+    _line(msg, sys.stderr)
+
+
+def _line(msg, file) -> None:
+    """One line on ``file`` (newlines folded), on its own line even under a progress bar."""
     line = " ".join(str(msg).split())
-    file = sys.stderr if file is None else file
     try:
         from tqdm import tqdm
 
@@ -148,7 +151,7 @@ def cmd_analyze(args) -> int:
         msg = f"{path.name}: states {''.join(str(s) for s, *_ in _runs(res.states))}"
         if trial.state is not None:
             msg += f", frame accuracy {100 * frame_accuracy(trial.state, res.states):.1f}%"
-        _error(msg, file=sys.stdout)  # on its own line, not after the progress bar's
+        _line(msg, sys.stdout)
     if failures:
         if len(paths) > 1:
             _error(f"{failures} of {len(paths)} trials failed")
@@ -444,6 +447,11 @@ _STRIDE_HELP = ("time (s) between the centres of neighbouring window fits (0: a 
                 "sample; k samples: ~1/k of the window fits' cost; AnalysisConfig.stride_s)")
 
 
+_NOISE_HELP = ("pose noise of the simulated trials, std of position / rotation: low 0.02 mm / 0.02 deg, "
+               "medium 0.05 mm / 0.05 deg, high 0.2 mm / 0.2 deg (simulate.NOISE_PRESETS)")
+_PRESET_HELP = "transition preset of the final passes: HMM-2f (flexible) or HMM-2r (rigid)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .readers import add_input_options
 
@@ -458,8 +466,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--n", type=int, default=4, help="number of simulated trials")
     d.add_argument("--seed", type=int, default=0, help="random seed of the simulated trials")
     d.add_argument("--noise", default="medium", choices=["low", "medium", "high"],
-                   help="pose noise of the simulated trials, std of position / rotation: low 0.02 mm / 0.02 deg, "
-                   "medium 0.05 mm / 0.05 deg, high 0.2 mm / 0.2 deg")
+                   help=_NOISE_HELP)
     d.set_defaults(func=cmd_demo)
 
     s = sub.add_parser("simulate", help="write synthetic trials with ground truth")
@@ -467,8 +474,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--n", type=int, default=20, help="number of trials")
     s.add_argument("--seed", type=int, default=0, help="random seed (the same seed writes the same trials)")
     s.add_argument("--noise", default="medium", choices=["low", "medium", "high"],
-                   help="pose noise of the simulated trials, std of position / rotation: low 0.02 mm / 0.02 deg, "
-                   "medium 0.05 mm / 0.05 deg, high 0.2 mm / 0.2 deg")
+                   help=_NOISE_HELP)
     s.add_argument("--rate", type=float, default=None, help="sampling rate (Hz); random 25..1000 if omitted")
     s.set_defaults(func=cmd_simulate)
 
@@ -479,7 +485,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     a.add_argument("--out", required=True, help="output folder for result JSON files")
     a.add_argument("--preset", default="flexible", choices=["flexible", "rigid"],
-                   help="transition preset of the final passes: HMM-2f (flexible) or HMM-2r (rigid)")
+                   help=_PRESET_HELP)
     a.add_argument("--window", type=float, default=0.5, help="window length (s)")
     a.add_argument("--stride", type=float, default=0.0,
                    help=_STRIDE_HELP)
@@ -505,7 +511,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("trials", nargs="+", help="trial files, folders of .npz files, or globs")
     b.add_argument("--out", required=True, help="output folder for result JSON files and summary.csv")
     b.add_argument("--preset", default="flexible", choices=["flexible", "rigid"],
-                   help="transition preset of the final passes: HMM-2f (flexible) or HMM-2r (rigid)")
+                   help=_PRESET_HELP)
     b.add_argument("--window", type=float, default=0.5, help="window length (s)")
     b.add_argument("--stride", type=float, default=0.0,
                    help=_STRIDE_HELP)
