@@ -757,20 +757,23 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
     li1 = task.safe_log([0.6, 0.4])
     p_leave = min(0.5, dt / cfg.mean_duration)
     lt1 = task.safe_log([[1 - p_leave, p_leave], [p_leave, 1 - p_leave]])
-    geom = None
-    # best-scoring plane first; fall back to the next ones if its pooled fit is not physical
+    # the best-ranked planes' pooled fits (those with a physical peg), in rank order; the
+    # pooled plane that best explains the whole trial wins (ties: the better-ranked)
+    pooled = []
     for n_init, theta_best, g_best in ranked[:RANKED_PLANES]:
         obs1 = np.arcsinh(g_best / (4 * sigma0))[:, None]
-        face1 = (_decode(obs1, np.ones_like(obs1, bool), task.PASS1_EMISSIONS, li1, lt1, N) == 1) & valid
-        if face1.sum() < 8:
+        face = (_decode(obs1, np.ones_like(obs1, bool), task.PASS1_EMISSIONS, li1, lt1, N) == 1) & valid
+        if face.sum() < 8:
             continue
-        cand, sigma, _ = pool_face(poses, face1, n_init, float(theta_best[3]), float(theta_best[4]))
+        cand, s_cand, _ = pool_face(poses, face, n_init, float(theta_best[3]), float(theta_best[4]))
         if _plausible_peg(cand):
-            geom = cand
-            break
+            pooled.append((face, cand, s_cand))
+            if len(pooled) >= POOLED_PLANES:
+                break
     timings["pass1_s"] = time.perf_counter() - t0
-    if geom is None:
+    if not pooled:
         return _no_contact_result(trial, poses, "no physically plausible face contact", cfg, t0)
+    face1, geom, sigma = pooled[_best_pooled_plane(poses, valid, [c for _, c, _ in pooled], sigma0)]
     sigma = max(sigma, 1e-7)
     # let the face segment grow to its full extent: the pooled plane explains samples
     # the single-window hypothesis missed; re-decode and re-pool until stable
@@ -931,6 +934,8 @@ def _final_properties(poses, n0, theta, path, sigma, erode=0, last_fit=None):
 HYP_LENGTHS = (0.04, 0.07, 0.11, 0.17, 0.27)
 #: pass 1 tries the pooled fits of this many best-ranked plane hypotheses, best first
 RANKED_PLANES = 6
+#: of those, pass 1 compares this many pooled fits with a physical peg (the first ones)
+POOLED_PLANES = 3
 
 
 @batchable
@@ -1000,7 +1005,7 @@ def _best_plane_hypothesis(poses, win, normals, rms1, sigma0, half, n_hyp=24, gr
     return [(normals_g[h], np.array([0.0, 0.0, thg[h, 2], thg[h, 3], thg[h, 4]]), g[h]) for _, h in ranked]
 
 
-def _plane_score(p, a, valid, n, gh, R, L, sigma0, label: str = ""):
+def _plane_score(p, a, valid, n, gh, R, L, sigma0, label: str = "", aligned: bool = False):
     """Pass 1's score of one grown plane hypothesis (normal ``n``, peg ``R``, ``L`` (m), its face
     gaps ``gh`` (N,) m at the samples' positions ``p`` (N, 3) and axes ``a`` (N, 3)), or
     ``None`` when it has fewer than 8 inliers or they do not rest on a face the peg points into.
@@ -1009,6 +1014,16 @@ def _plane_score(p, a, valid, n, gh, R, L, sigma0, label: str = ""):
     not over the hole, minus twice the samples below the plane outside one hole-sized disk
     (with fewer than 3 samples below the plane: the inliers, nothing subtracted). It is at
     most the number of inliers. ``label`` names the hypothesis in the ``CONTACTJAX_DEBUG`` line.
+
+    ``aligned``: also subtract twice the samples below the plane that are tilted too far
+    from ``n`` to be in a hole along it: a peg whose lowest rim point is ``depth`` below
+    the face and whose axis is tilted ``theta`` from the hole's has the highest point of
+    its bottom rim ``2 R sin(theta)`` higher; when that exceeds ``depth + 3 sigma0 + 0.1 R``
+    the rim straddles the face, which a peg in a tilted entry or inserted does not (it is
+    at most a corner dipped over the hole's edge). A wrong plane through a tilted entry
+    sees the in-hole motion tilted by its own error (10-50 deg), the true one within a few
+    degrees. Used on pooled fits (:func:`_best_pooled_plane`), whose normals are close
+    enough for it; single-window hypotheses can be several degrees off.
     """
     # the bottom rim can only rest on a face the peg points into (tilt < 60 deg)
     into = -(a @ n) > 0.5
@@ -1022,7 +1037,11 @@ def _plane_score(p, a, valid, n, gh, R, L, sigma0, label: str = ""):
         b = p[pen] + L * a[pen]
         lat = b - np.outer(b @ n, n)
         centre = np.median(lat, axis=0)
-        far = int(np.sum(np.linalg.norm(lat - centre, axis=1) > 2.0 * R))
+        out = np.linalg.norm(lat - centre, axis=1) > 2.0 * R
+        if aligned:
+            sin_tilt = np.sqrt(np.maximum(0.0, 1.0 - (a[pen] @ n) ** 2))
+            out |= 2.0 * R * sin_tilt > -gh[pen] + 3 * sigma0 + 0.1 * R
+        far = int(np.sum(out))
         # a face contact cannot rest on the hole: inliers whose lowest rim point is
         # over the hole region (a tilted entry seen through a wrong plane) do not count
         w = n - (a[inl] @ n)[:, None] * a[inl]
@@ -1034,6 +1053,22 @@ def _plane_score(p, a, valid, n, gh, R, L, sigma0, label: str = ""):
         print(f"   hyp{label}: n {np.round(n, 3)} R {R * 1e3:.2f} L {L * 1e3:.1f} on {n_on}/{int(inl.sum())} far {far} "
               f"score {n_on - 2.0 * far}")
     return n_on - 2.0 * far
+
+
+def _best_pooled_plane(poses, valid, geoms, sigma0) -> int:
+    """Index of the pooled face fit (:class:`PegPlane` list ``geoms``, in rank order) with the
+    best :func:`_plane_score` (``aligned=True``) on the ``valid`` (N,) samples; ties and
+    unscored fits (fewer than 8 inliers): the earlier one."""
+    if len(geoms) == 1:
+        return 0
+    p, rot, a = jnp.asarray(poses.p), jnp.asarray(poses.rot), poses.rot[:, :, 2]
+    scores = []
+    for j, gm in enumerate(geoms):
+        gh = np.asarray(_face_gaps(p, rot, gm.n, gm.d, gm.R, gm.L))
+        sc = _plane_score(poses.p, a, valid, np.asarray(gm.n), gh, float(gm.R), float(gm.L), sigma0,
+                          label=f" pooled {j}", aligned=True)
+        scores.append(-np.inf if sc is None else sc)
+    return int(np.argmax(scores))
 
 
 def _rank_planes(p, a, valid, thg, g, normals, sigma0, keep, centres=None):

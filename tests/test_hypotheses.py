@@ -337,6 +337,41 @@ def test_plane_ranking_scores_only_what_the_best_need(face_trial, monkeypatch, c
         assert sum(s.strip().startswith(f"hyp {h} (window at sample {3 * h + 7}):") for s in lines) == 1
 
 
+def _tilted_axes(tilt_deg: float, k: int) -> np.ndarray:
+    """``k`` peg axes tilted ``tilt_deg`` from ``-z`` (about x)."""
+    t = np.radians(tilt_deg)
+    return np.tile([0.0, np.sin(t), -np.cos(t)], (k, 1))
+
+
+@pytest.mark.parametrize("tilt_deg, depth, expected", [
+    # 2 R sin(tilt) against depth + 3 sigma + 0.1 R = depth + 0.65 mm (R 5 mm, sigma 50 um)
+    (0.0, 2e-3, 20.0),  # in the hole along n: nothing subtracted
+    (20.0, 2e-3, 20.0 - 2 * 30),  # 3.42 mm > 2.65 mm: the rim would straddle the face
+    (20.0, 3e-3, 20.0),  # 3.42 mm < 3.65 mm: a tilted entry this deep is possible
+    (6.0, 3e-4, 20.0 - 2 * 30),  # 1.05 mm > 0.95 mm
+    (4.0, 3e-4, 20.0),  # 0.70 mm < 0.95 mm
+])
+def test_plane_score_aligned_counts_samples_too_tilted_to_be_in_the_hole(tilt_deg, depth, expected):
+    """`_plane_score(aligned=True)` also subtracts twice each sample below the plane whose
+    bottom rim would straddle the face (2 R sin(tilt) > depth + 3 sigma + 0.1 R), computed
+    here by hand on a plane z = 0; ``aligned=False`` does not look at the tilt."""
+    from contactjax.segment import _plane_score
+
+    R, L, sigma = 5e-3, 0.1, 5e-5
+    n = np.array([0.0, 0.0, 1.0])
+    # 20 samples on the face, 3 R beside the hole; 30 below it, their peg bottoms over the hole
+    a_on = _tilted_axes(10.0, 20)
+    a_pen = _tilted_axes(tilt_deg, 30)
+    b_on = np.tile([3 * R, 0.0, 0.0], (20, 1))
+    b_pen = np.column_stack([np.linspace(-0.2, 0.2, 30) * R, np.zeros(30), np.full(30, -depth)])
+    a = np.concatenate([a_on, a_pen])
+    p = np.concatenate([b_on, b_pen]) - L * a
+    gh = np.concatenate([np.zeros(20), np.full(30, -depth)])
+    valid = np.ones(50, bool)
+    assert _plane_score(p, a, valid, n, gh, R, L, sigma) == 20.0
+    assert _plane_score(p, a, valid, n, gh, R, L, sigma, aligned=True) == expected
+
+
 def test_grow_subset_tiers_equal_one_subset_refit(face_trial):
     """The 'lm' growth refits hypotheses with at most n_fit / 2 inliers on n_fit / 2 slots
     and the others on n_fit: against `_grow_one` on n_fit slots for all, with hypotheses

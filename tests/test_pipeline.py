@@ -25,7 +25,7 @@ from contactjax.io import make_trial
 from contactjax.metrics import frame_accuracy, property_errors, segments
 from contactjax.results import Result
 from contactjax.segment import AnalysisConfig, AnalysisError, analyze
-from contactjax.simulate import SimConfig, simulate_trial
+from contactjax.simulate import SimConfig, simulate_many, simulate_trial
 
 PROP_KEYS = ("peg_radius", "peg_length", "hole_radius", "hole_center", "hole_axis")
 
@@ -255,6 +255,23 @@ def test_both_presets_work_on_the_likely_sequence():
     assert frame_accuracy(trial.state, flex.states) >= 0.9, _summary(trial, flex)
     assert frame_accuracy(trial.state, rigid.states) >= 0.9, _summary(trial, rigid)
     assert rigid.config["preset"] == "rigid" and flex.config["preset"] == "flexible"
+
+
+def test_a_late_face_contact_is_not_mistaken_for_a_plane_through_the_tilted_entry():
+    """The known failure mode of a short or late face contact: ``simulate_many(10, 1)``'s
+    trial 9 (medium noise, 117 Hz, 1 4 1 3 1 3 4 2 1) touches the face only at its end, for
+    1.8 s, while its 4.6 s of tilted entry fit a plane 37 deg off the face with a 19 mm peg.
+    Pass 1 ranked that plane first and took it (37 % of the frames right). Comparing the
+    pooled fits of the best-ranked planes rules it out: the in-hole samples lean 30-37 deg
+    from its normal, and a peg in a hole is aligned with it to within a few degrees."""
+    trial = simulate_many(10, 1, noise="medium")[9]
+    assert trial.truth["sequence"] == [1, 4, 1, 3, 1, 3, 4, 2, 1]
+    res = analyze(trial)
+    msg = _summary(trial, res)
+    assert frame_accuracy(trial.state, res.states) >= 0.9, msg
+    errs = property_errors(res.properties, trial.truth)
+    assert errs["peg_radius_rel"] <= 0.1, msg
+    assert errs["hole_axis_deg"] <= 1.5, msg
 
 
 # --------------------------------------------------------------------------- degenerate trials
