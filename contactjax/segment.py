@@ -773,12 +773,14 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
     timings["pass1_s"] = time.perf_counter() - t0
     if not pooled:
         return _no_contact_result(trial, poses, "no physically plausible face contact", cfg, t0)
-    face1, geom, sigma = pooled[_best_pooled_plane(poses, valid, [c for _, c, _ in pooled], sigma0)]
+    P_, R_ = jnp.asarray(poses.p), jnp.asarray(poses.rot)
+    gaps = [np.asarray(_face_gaps(P_, R_, c.n, c.d, c.R, c.L)) for _, c, _ in pooled]
+    best = _best_pooled_plane(poses, valid, [c for _, c, _ in pooled], gaps, sigma0)
+    (face1, geom, sigma), g_pool = pooled[best], gaps[best]
     sigma = max(sigma, 1e-7)
     # let the face segment grow to its full extent: the pooled plane explains samples
     # the single-window hypothesis missed; re-decode and re-pool until stable
     for _ in range(3):
-        g_pool = np.asarray(_face_gaps(jnp.asarray(poses.p), jnp.asarray(poses.rot), geom.n, geom.d, geom.R, geom.L))
         obs1 = np.arcsinh(g_pool / (4 * sigma0))[:, None]
         face_new = (_decode(obs1, np.ones_like(obs1, bool), task.PASS1_EMISSIONS, li1, lt1, N) == 1) & valid
         if face_new.sum() < 8 or np.array_equal(face_new, face1):
@@ -787,10 +789,10 @@ def analyze(trial: Trial, config: AnalysisConfig | None = None, hmm=None) -> Res
         if not _plausible_peg(cand):
             break
         face1, geom, sigma = face_new, cand, max(s_new, 1e-7)
+        g_pool = np.asarray(_face_gaps(P_, R_, geom.n, geom.d, geom.R, geom.L))
 
     # ---- pass 2: all four states with plane/R/L fixed; hole models per window
     t1 = time.perf_counter()
-    P_, R_ = jnp.asarray(poses.p), jnp.asarray(poses.rot)
     f3, f4 = fit_hole_windows(win, geom, rh_ratio=cfg.rh_ratio, max_iter=cfg.lm_iterations)
     R = float(geom.R)
     rms3, cond3, th3 = per_sample(f3.rms), per_sample(f3.cond), per_sample(f3.theta)
@@ -1055,16 +1057,15 @@ def _plane_score(p, a, valid, n, gh, R, L, sigma0, label: str = "", aligned: boo
     return n_on - 2.0 * far
 
 
-def _best_pooled_plane(poses, valid, geoms, sigma0) -> int:
-    """Index of the pooled face fit (:class:`PegPlane` list ``geoms``, in rank order) with the
-    best :func:`_plane_score` (``aligned=True``) on the ``valid`` (N,) samples; ties and
-    unscored fits (fewer than 8 inliers): the earlier one."""
+def _best_pooled_plane(poses, valid, geoms, gaps, sigma0) -> int:
+    """Index of the pooled face fit (:class:`PegPlane` list ``geoms``, in rank order, with their
+    face gaps ``gaps``, each (N,) m) with the best :func:`_plane_score` (``aligned=True``) on
+    the ``valid`` (N,) samples; ties and unscored fits (fewer than 8 inliers): the earlier one."""
     if len(geoms) == 1:
         return 0
-    p, rot, a = jnp.asarray(poses.p), jnp.asarray(poses.rot), poses.rot[:, :, 2]
+    a = poses.rot[:, :, 2]
     scores = []
-    for j, gm in enumerate(geoms):
-        gh = np.asarray(_face_gaps(p, rot, gm.n, gm.d, gm.R, gm.L))
+    for j, (gm, gh) in enumerate(zip(geoms, gaps)):
         sc = _plane_score(poses.p, a, valid, np.asarray(gm.n), gh, float(gm.R), float(gm.L), sigma0,
                           label=f" pooled {j}", aligned=True)
         scores.append(-np.inf if sc is None else sc)
